@@ -1,0 +1,113 @@
+"""Sampling batches from arrays held in (accelerator) memory, as an alternative to the grain loader.
+
+``load_arrays`` reads a split into stacked numpy arrays (episodes padded to the longest length);
+after ``jax.device_put`` the jittable ``sample_batch(key, arrays, batch_size, horizon)`` draws
+(episode, t) uniformly over all valid timesteps, the same distribution as the grain pipeline, and
+gathers the "Batches" dict on the device. ``gather_samples`` gives the batch of chosen
+(episode, t); for the same (episode, t) it equals ``pipeline.EpisodeSource.sample``.
+
+Seed-parallel use: ``jax.vmap(sample_batch, in_axes=(0, None, None, None))`` with one key per seed;
+each seed's draws depend only on its key. Sampling is with replacement (not epoch-based), unlike
+the grain loader.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from wavelet_jax.data import episodes as ep
+from wavelet_jax.data import pipeline
+
+
+def load_arrays(
+    data_dir: str | os.PathLike,
+    cameras: Sequence[str],
+    split: str = "train",
+    *,
+    val_fraction: float = 0.2,
+    split_seed: int = 0,
+    image_size: tuple[int, int] | None = None,
+    max_bytes: int | None = None,
+    progress: bool = True,
+) -> dict[str, np.ndarray]:
+    """Reads the episodes of ``split`` into stacked arrays (same split as the grain pipeline).
+
+    Returns (E episodes, Tm = longest length, C cameras):
+      images uint8 [E, Tm, C, H, W, 3] (zeros past each length), background uint8 [E, C, H, W, 3]
+      (stored background or first frame), qpos f32 [E, Tm, Dq], actions f32 [E, Tm, Da],
+      lengths int32 [E].
+    Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
+    """
+    infos = pipeline.select_episodes(
+        data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed, image_size=image_size
+    )
+    E, Tm, C = len(infos), max(i.length for i in infos), len(cameras)
+    H, W = infos[0].image_size
+    nbytes = E * Tm * C * H * W * 3
+    if max_bytes is not None and nbytes > max_bytes:
+        raise MemoryError(
+            f"{data_dir}: split '{split}' needs {nbytes / 2**30:.2f} GiB of images "
+            f"({E} episodes x {Tm} steps x {C} cameras x {H}x{W}), over max_bytes={max_bytes / 2**30:.2f} GiB"
+        )
+    out = {
+        "images": np.zeros((E, Tm, C, H, W, 3), np.uint8),
+        "background": np.zeros((E, C, H, W, 3), np.uint8),
+        "qpos": np.zeros((E, Tm, infos[0].qpos_dim), np.float32),
+        "actions": np.zeros((E, Tm, infos[0].action_dim), np.float32),
+        "lengths": np.array([i.length for i in infos], np.int32),
+    }
+    for e, info in enumerate(tqdm(infos, desc=f"loading {split} episodes", disable=not progress)):
+        T = info.length
+        with ep.open_episode(info.path) as f:
+            out["qpos"][e, :T] = f[ep.QPOS][()]
+            out["actions"][e, :T] = f[ep.ACTION][()]
+            for c, cam in enumerate(cameras):
+                out["images"][e, :T, c] = f[f"{ep.IMAGES}/{cam}"][()]
+                if info.has_background:
+                    out["background"][e, c] = f[f"{ep.BACKGROUND}/{cam}"][()]
+                else:  # ACT's files: first frame, as the grain source does
+                    out["background"][e, c] = out["images"][e, 0, c]
+    return out
+
+
+def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
+    """The batch dict of samples (episode[b], t[b]); episode, t int [B]. jit-safe (horizon static).
+
+    Returns images/background uint8 [B, C, H, W, 3], qpos f32 [B, Dq], actions f32 [B, H, Da]
+    (zeros past the episode end) and is_pad bool [B, H].
+    """
+    episode = jnp.asarray(episode, jnp.int32)
+    t = jnp.asarray(t, jnp.int32)
+    images, actions = jnp.asarray(arrays["images"]), jnp.asarray(arrays["actions"])
+    steps = t[:, None] + jnp.arange(horizon, dtype=jnp.int32)  # [B, H]
+    valid = steps < jnp.asarray(arrays["lengths"])[episode][:, None]
+    chunk = actions[episode[:, None], jnp.minimum(steps, actions.shape[1] - 1)]  # [B, H, Da]
+    return {
+        "images": images[episode, t],
+        "background": jnp.asarray(arrays["background"])[episode],
+        "qpos": jnp.asarray(arrays["qpos"])[episode, t],
+        "actions": jnp.where(valid[..., None], chunk, 0.0).astype(jnp.float32),
+        "is_pad": ~valid,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("batch_size", "horizon"))
+def sample_batch(key: jax.Array, arrays, batch_size: int, horizon: int) -> dict[str, jax.Array]:
+    """Draws B (episode, t) uniformly over all valid timesteps and gathers their batch dict.
+
+    Every valid timestep of every episode has probability 1 / sum(lengths), like one draw of the
+    grain pipeline's flat (episode, t) index.
+    """
+    lengths = jnp.asarray(arrays["lengths"], jnp.int32)
+    ends = jnp.cumsum(lengths)  # [E]
+    flat = jax.random.randint(key, (batch_size,), 0, ends[-1])
+    episode = jnp.searchsorted(ends, flat, side="right").astype(jnp.int32)
+    t = flat - (ends[episode] - lengths[episode])
+    return gather_samples(arrays, episode, t, horizon)
