@@ -1,0 +1,169 @@
+
+
+# --------------------------------------------------------------------------------------------------
+# Run configs (one per task file; ``get_config(task, arg)`` is what every configs/<task>.py calls)
+# --------------------------------------------------------------------------------------------------
+
+# Episode lengths are the env's; the data directory is derived from the task, image size and
+# cameras unless set, so variants never overwrite each other's demonstrations.
+VARIANTS = ("smoke", "cpu", "finetune")
+
+
+def run_config(task: str) -> ml_collections.ConfigDict:
+    """The paper's setting for ``task`` (Table "Key hyperparameters"; 100 demonstrations)."""
+    c = ml_collections.ConfigDict()
+    c.task = task
+    c.policy = "wavelet"  # wavelet | act
+    c.seed = 0  # seeds are seed, seed + 1, ..., seed + num_seeds - 1
+    c.num_seeds = 1  # seed-parallel: one process, vmapped over parameters, optimizer, PRNG, data
+    c.cameras = ("top",)  # the paper's single camera
+    c.image_size = (480, 640)  # (H, W) RGB
+    c.horizon = 40  # H
+    m = model_config()
+    for k in ("image_size", "num_cameras", "horizon"):  # set once, at the top level
+        del m[k]
+    c.model = m
+    c.batch_size = 32
+    c.num_steps = 100_000
+    c.optim = ml_collections.ConfigDict(
+        dict(lr=1e-4, weight_decay=1e-4, b1=0.9, b2=0.999, eps=1e-8, warmup_steps=0, schedule="constant",
+             final_lr_ratio=0.0, grad_clip=0.0)
+    )
+    c.loss = ml_collections.ConfigDict(dict(wpa_weight=0.01, rho_l=0.05, rho_u=0.20, kl_weight=10.0))
+    c.data = ml_collections.ConfigDict(
+        dict(
+            dir="",  # "" -> data/<task>_<H>x<W>_<cameras>
+            episodes=100,  # demonstrations recorded (and used); validation split taken from them
+            val_fraction=0.1,
+            split_seed=0,
+            record_seed=0,
+            record_batch=25,  # episodes simulated at once while recording
+            record_if_missing=True,
+            loader="grain",  # grain (host workers) | device (sample from accelerator memory)
+            num_workers=2,
+        )
+    )
+    c.env = ml_collections.ConfigDict(dict(table_color="default", bg_occlusion=(0.0, 0.0)))
+    c.log_every = 100
+    c.val_every = 2_000
+    c.val_batches = 20  # 0 = the whole validation split
+    c.checkpoint_every = 2_000
+    c.keep_checkpoints = 3
+    c.eval = ml_collections.ConfigDict(
+        dict(every=0, episodes=50, batch_size=50, execution="ensemble", ensemble_k=0.01, chunk_steps=10, seed=10_000)
+    )
+    c.pretrained = ml_collections.ConfigDict(dict(resnet18="", efficientnet_b0=""))
+    c.sharding = "auto"  # auto | seeds | data
+    c.distributed = ml_collections.ConfigDict(
+        dict(enabled=False, coordinator_address="", num_processes=-1, process_id=-1)
+    )
+    c.progress = True
+    c.debug_nan_at_step = -1  # fault injection for tests: poison the loss at this step
+    return c
+
+
+def _apply_smoke(c: ml_collections.ConfigDict) -> None:
+    """Tiny model, 64x64, a few hundred steps: minutes on a CPU, demonstrations included."""
+    tiny = tiny_model_config()
+    for k in ("image_size", "num_cameras", "horizon"):
+        del tiny[k]
+    c.model = tiny
+    c.image_size = (64, 64)
+    c.horizon = 16
+    c.batch_size = 8
+    c.num_steps = 300
+    c.optim.lr = 3e-4
+    c.data.episodes = 10
+    c.data.val_fraction = 0.2
+    c.data.record_batch = 10
+    c.data.num_workers = 0
+    c.log_every = 20
+    c.val_every = 100
+    c.val_batches = 4
+    c.checkpoint_every = 100
+    c.eval.episodes = 4
+    c.eval.batch_size = 4
+
+
+def _apply_cpu(c: ml_collections.ConfigDict) -> None:
+    """Sized for a 2-core CPU (about an hour) while still learning the task: 96x128, narrow CNNs."""
+    c.image_size = (96, 128)
+    c.model.backbone_width = 16
+    c.model.bg_width_mult = 0.5
+    c.model.bg_depth_mult = 0.5
+    c.model.ff_dim = 512
+    c.model.token_dim = 128
+    c.batch_size = 16
+    c.num_steps = 6_000
+    c.optim.lr = 2e-4
+    c.data.episodes = 50
+    c.data.record_batch = 25
+    c.log_every = 50
+    c.val_every = 500
+    c.checkpoint_every = 500
+
+
+def _set_path(c: ml_collections.ConfigDict, dotted: str, raw: str) -> None:
+    import ast
+
+    node = c
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        if p not in node:
+            raise KeyError(f"config override {dotted}={raw}: no field {p!r}")
+        node = node[p]
+    if parts[-1] not in node:
+        raise KeyError(f"config override {dotted}={raw}: no field {parts[-1]!r} (known: {sorted(node.keys())})")
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw  # a bare string
+    old = node[parts[-1]]
+    if isinstance(old, tuple) and isinstance(value, list):
+        value = tuple(value)
+    if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    node[parts[-1]] = value
+
+
+def get_config(task: str, arg: str | None = None) -> ml_collections.ConfigDict:
+    """``arg``: comma-separated variants (smoke, cpu, finetune) and key=value pairs, e.g.
+    "smoke,num_seeds=2,model.dec_layers=2" (tuples as "image_size=(240,320)")."""
+    c = run_config(task)
+    for item in _split_arg(arg):
+        if "=" in item:
+            k, v = item.split("=", 1)
+            _set_path(c, k.strip(), v.strip())
+        elif item == "smoke":
+            _apply_smoke(c)
+        elif item == "cpu":
+            _apply_cpu(c)
+        elif item == "finetune":
+            _apply_finetune(c)
+        else:
+            raise ValueError(f"unknown config variant {item!r}; known: {VARIANTS} or key=value")
+    return c
+
+
+def _apply_finetune(c: ml_collections.ConfigDict) -> None:
+    c.finetune = ml_collections.ConfigDict(dict(from_workdir="runs/transfer_cube", checkpoint="best"))
+    c.num_steps = 20_000
+
+
+def _split_arg(arg: str | None) -> list[str]:
+    """Splits on commas outside brackets ("image_size=(240,320),smoke" -> two items)."""
+    if not arg:
+        return []
+    items, depth, cur = [], 0, ""
+    for ch in arg:
+        if ch in "([":
+            depth += 1
+        elif ch in ")]":
+            depth -= 1
+        if ch == "," and depth == 0:
+            items.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    items.append(cur)
+    return [i.strip() for i in items if i.strip()]

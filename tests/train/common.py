@@ -1,0 +1,87 @@
+"""Helpers for the training tests: a small learnable synthetic dataset and a tiny run config."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from wavelet_jax.data.episodes import write_episode
+
+REPO = Path(__file__).resolve().parents[2]
+LENGTHS = (24, 28, 20, 26, 22)
+
+
+def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0) -> Path:
+    """Episodes whose actions are a smooth function of time and of a per-episode offset that the
+    image brightness reveals, so a policy can lower its loss quickly."""
+    rng = np.random.default_rng(seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    for i, T in enumerate(lengths):
+        offset = rng.uniform(-1, 1)
+        t = np.arange(T, dtype=np.float32)[:, None]
+        base = np.sin(0.2 * t + np.arange(14, dtype=np.float32)[None] * 0.3) + offset
+        qpos = base.astype(np.float32)
+        action = np.roll(base, -1, axis=0).astype(np.float32)
+        level = np.uint8(np.clip(128 + 100 * offset, 0, 255))
+        frames = np.full((T, *size, 3), level, np.uint8)
+        frames[:, : size[0] // 2] = (t[:, :, None, None] * 8 % 255).astype(np.uint8)
+        write_episode(
+            directory / f"episode_{i}.hdf5", qpos=qpos, qvel=np.zeros_like(qpos), action=action,
+            images={"top": frames}, background={"top": np.full((*size, 3), 90, np.uint8)},
+        )
+    return directory
+
+
+def tiny_config(data_dir: Path, **overrides):
+    from configs import common
+
+    c = common.get_config("transfer_cube", "smoke")
+    c.data.dir = str(data_dir)
+    c.data.episodes = len(LENGTHS)
+    c.data.record_if_missing = False
+    c.data.val_fraction = 0.2
+    c.batch_size = 4
+    c.num_steps = 12
+    c.log_every = 3
+    c.val_every = 6
+    c.val_batches = 2
+    c.checkpoint_every = 4
+    c.model.dropout = 0.1
+    c.progress = False
+    for k, v in overrides.items():
+        node = c
+        parts = k.split(".")
+        for p in parts[:-1]:
+            node = node[p]
+        node[parts[-1]] = v
+    return c
+
+
+def run_train_subprocess(config, workdir: Path, env_extra=None, wait=True, **popen_kw):
+    """Runs ``train_and_evaluate`` of a JSON-serialised config in a fresh Python process."""
+    cfg_path = Path(workdir).parent / f"{Path(workdir).name}_config.json"
+    cfg_path.write_text(json.dumps(config.to_dict()))
+    code = (
+        "import json, sys, ml_collections\n"
+        "from wavelet_jax.train import train_and_evaluate\n"
+        "cfg = ml_collections.ConfigDict(json.load(open(sys.argv[1])))\n"
+        "print(json.dumps(train_and_evaluate(cfg, sys.argv[2])), flush=True)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+    env.update(env_extra or {})
+    cmd = [sys.executable, "-c", code, str(cfg_path), str(workdir)]
+    if not wait:
+        return subprocess.Popen(cmd, env=env, cwd=REPO, **popen_kw)
+    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+
+
+def final_params(workdir: Path):
+    """Parameters (all seeds) of the latest checkpoint of a workdir, as numpy."""
+    from wavelet_jax.train.checkpoint import load_policy
+
+    return load_policy(workdir, "latest").variables["params"]

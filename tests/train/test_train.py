@@ -1,0 +1,183 @@
+"""Training run: seeds, resume, kill/resume determinism, NaN guard, config errors, sharding."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from tests.train.common import final_params, run_train_subprocess, tiny_config, write_dataset
+from wavelet_jax.train import ConfigError, NonFiniteLossError, train_and_evaluate
+from wavelet_jax.train.checkpoint import CheckpointError, load_policy
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("train_data"))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+    # Runs in this module compile the same programs many times; share them through the cache,
+    # also with the subprocesses (JAX_COMPILATION_CACHE_DIR).
+    d = str(tmp_path_factory.mktemp("jax_cache"))
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = d
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    yield d
+    jax.config.update("jax_compilation_cache_dir", old)
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def run_s2(data_dir, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("s2") / "run"
+    summary = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
+    return wd, summary
+
+
+def test_run_outputs_and_resume(run_s2, data_dir):
+    wd, summary = run_s2
+    assert summary["steps"] == 12
+    assert (wd / "config.json").exists() and (wd / "summary.json").exists()
+    assert sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit())[-1] == 12
+    assert any((wd / "best").iterdir())
+    rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if r["split"] == "train"]
+    assert [r["step"] for r in train_rows] == [3, 4, 6, 8, 9, 12]
+    assert len(train_rows[0]["loss"]) == 2  # one value per seed
+    assert any(r["split"] == "val" for r in rows)
+    assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
+    # Running again resumes instead of starting over: nothing left to do, parameters unchanged.
+    before = _leaves(final_params(wd))
+    again = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
+    assert again["steps"] == 12
+    for a, b in zip(before, _leaves(final_params(wd))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_two_seeds_vmapped_equal_two_single_runs(run_s2, data_dir, tmp_path):
+    wd2, _ = run_s2
+    both = final_params(wd2)
+    for i, seed in enumerate((0, 1)):
+        wd = tmp_path / f"seed{seed}"
+        train_and_evaluate(tiny_config(data_dir, seed=seed, num_seeds=1), wd)
+        single = final_params(wd)
+        for a, b in zip(_leaves(jax.tree.map(lambda x: x[i], both)), _leaves(jax.tree.map(lambda x: x[0], single))):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+def test_seeds_differ(run_s2):
+    p = final_params(run_s2[0])
+    a, b = _leaves(jax.tree.map(lambda x: x[0], p)), _leaves(jax.tree.map(lambda x: x[1], p))
+    assert any(not np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_load_policy_best_and_errors(run_s2, tmp_path):
+    wd, summary = run_s2
+    pol = load_policy(wd, "best", seeds=[1])
+    assert pol.seeds == [1] and pol.stats.action_mean.shape == (14,)
+    with pytest.raises(CheckpointError, match="seed index 5"):
+        load_policy(wd, "best", seeds=[5])
+    with pytest.raises(CheckpointError, match="no checkpoint at step 7"):
+        load_policy(wd, 7)
+    with pytest.raises(CheckpointError, match="not a training workdir"):
+        load_policy(tmp_path)
+
+
+def test_kill_and_resume_is_bit_identical(data_dir, tmp_path):
+    cfg = tiny_config(data_dir, num_steps=16, checkpoint_every=2, log_every=2, val_every=8)
+    ref = tmp_path / "ref"
+    r = run_train_subprocess(cfg, ref)
+    assert r.returncode == 0, r.stderr[-3000:]
+    killed = tmp_path / "killed"
+    proc = run_train_subprocess(cfg, killed, wait=False)
+    deadline = time.time() + 300
+    ck = killed / "checkpoints"
+    # Kill once a checkpoint past step 4 exists, i.e. mid-run.
+    while time.time() < deadline:
+        steps = [int(p.name) for p in ck.iterdir() if p.name.isdigit()] if ck.exists() else []
+        if steps and max(steps) >= 6 or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    r = run_train_subprocess(cfg, killed)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resuming" in r.stdout
+    for a, b in zip(_leaves(final_params(ref)), _leaves(final_params(killed))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_nan_stops_run_and_keeps_last_checkpoint(data_dir, tmp_path):
+    wd = tmp_path / "nan"
+    cfg = tiny_config(data_dir, num_steps=12, debug_nan_at_step=6, checkpoint_every=4, log_every=2)
+    with pytest.raises(NonFiniteLossError, match="non-finite loss .* at step 7.*step 4"):
+        train_and_evaluate(cfg, wd)
+    pol = load_policy(wd, "latest")
+    assert pol.step == 4
+    assert all(np.isfinite(x).all() for x in _leaves(pol.variables["params"]))
+
+
+def test_unreadable_checkpoint_falls_back(run_s2, tmp_path, capsys):
+    wd = tmp_path / "damaged"
+    shutil.copytree(run_s2[0], wd)
+    newest = wd / "checkpoints" / "12"
+    for f in newest.rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "state" in str(f):
+            f.write_bytes(b"garbage")
+    pol = load_policy(wd, "latest")
+    assert pol.step == 8
+    assert "step 12" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("task", "juggling", "config.task"),
+        ("batch_size", -4, "config.batch_size"),
+        ("image_size", (16, 16), "config.image_size"),
+        ("horizon", 12, "config.horizon"),
+        ("cameras", ("top", "belly"), "unknown camera 'belly'"),
+    ],
+)
+def test_config_errors_before_any_work(data_dir, tmp_path, field, value, match):
+    cfg = tiny_config(data_dir, **{field: value})
+    wd = tmp_path / "never"
+    with pytest.raises(ConfigError, match=match):
+        train_and_evaluate(cfg, wd)
+    assert not wd.exists()
+
+
+def test_data_parallel_on_four_fake_devices_equals_one(data_dir, tmp_path):
+    cfg = tiny_config(data_dir, num_steps=6, val_every=0, checkpoint_every=6, batch_size=4)
+    one, four = tmp_path / "one", tmp_path / "four"
+    r1 = run_train_subprocess(cfg, one)
+    r4 = run_train_subprocess(cfg, four, env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    assert r4.returncode == 0, r4.stderr[-3000:]
+    for a, b in zip(_leaves(final_params(one)), _leaves(final_params(four))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_seed_sharding_on_two_fake_devices(data_dir, tmp_path):
+    cfg = tiny_config(data_dir, num_steps=4, val_every=0, checkpoint_every=4, num_seeds=2, sharding="seeds")
+    wd = tmp_path / "seeds"
+    r = run_train_subprocess(cfg, wd, env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert len(jax.tree.leaves(final_params(wd))[0]) == 2

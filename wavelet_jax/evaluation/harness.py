@@ -1,0 +1,168 @@
+"""Batched evaluation rollouts: N episodes, physics + rendering + policy in one jitted ``lax.scan``.
+
+  ctrl = PolicyController(pdef, stats, cameras)        # or envs' scripted controller
+  rollout = make_rollout(env, ctrl, Execution("ensemble", k=0.01), video_episodes=4)
+  result = rollout(params, keys)                       # jit-compiled once, reused across seeds
+
+A controller has ``horizon`` (chunk length), ``start(params, states) -> cstate`` (called once,
+right after reset: the learned policy computes its World Prior Memory here, from the background
+images, so the background encoder runs once per episode) and ``query(params, cstate, states, t) ->
+[N, horizon, 14]`` raw actions. Execution turns chunks into actions:
+
+* ``ensemble`` (ACT's temporal ensembling): query every step; the action for step t averages
+  every chunk that covers t, weighted exp(-k i) with i = 0 the oldest. Because the normalisation
+  cancels any common factor, chunk issued at step s gets weight exp(-k s), accumulated in two
+  running buffers (sum of weights, sum of weighted actions) that shift by one each step;
+* ``chunk``: query every n steps and execute n actions of the chunk open-loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Execution", "PolicyController", "make_rollout", "run_episodes"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Execution:
+    mode: str = "ensemble"  # ensemble | chunk
+    k: float = 0.01  # temporal-ensembling decay
+    chunk_steps: int = 10  # actions executed per query in chunk mode
+
+    def __post_init__(self):
+        if self.mode not in ("ensemble", "chunk"):
+            raise ValueError(f"execution mode must be 'ensemble' or 'chunk', got {self.mode!r}")
+        if self.mode == "chunk" and self.chunk_steps < 1:
+            raise ValueError(f"chunk_steps must be >= 1, got {self.chunk_steps}")
+        if self.k < 0:
+            raise ValueError(f"ensembling k must be >= 0, got {self.k}")
+
+
+def stack_cameras(views: dict, cameras: Sequence[str]) -> jax.Array:
+    """{camera: [N, H, W, 3]} -> [N, C, H, W, 3] in ``cameras`` order."""
+    return jnp.stack([views[c] for c in cameras], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyController:
+    """A trained policy (``PolicyDef`` + normalisation statistics) as a rollout controller."""
+
+    pdef: Any
+    stats: Any
+    cameras: tuple[str, ...]
+
+    @property
+    def horizon(self) -> int:
+        return int(self.pdef.cfg.horizon)
+
+    def start(self, variables, states):
+        backgrounds = stack_cameras(states.obs["background"], self.cameras)
+        return self.pdef.encode_world(variables, backgrounds)
+
+    def query(self, variables, memory, states, t):
+        images = stack_cameras(states.obs["images"], self.cameras)
+        qpos = self.stats.normalize_qpos(states.obs["qpos"])
+        chunk = self.pdef.act(variables, images, qpos, memory)
+        return self.stats.unnormalize_actions(chunk)
+
+
+def make_rollout(env, controller, execution: Execution, num_steps: int | None = None, video_episodes: int = 0):
+    """-> jitted ``rollout(params, keys[N]) -> dict`` with per-episode results:
+
+    ``stages`` bool [N, 3] (reached at any step), ``max_reward`` [N], ``stage_curve`` bool [T, N, 3]
+    (cumulative stages after each step) and, if ``video_episodes`` > 0, ``frames`` uint8
+    [T, V, C, H, W, 3] of the first V episodes (all env cameras, in ``env.camera_names`` order).
+    """
+    T = int(num_steps or env.episode_length)
+    step = jax.vmap(env.step)
+    cams = tuple(env.camera_names)
+    V = int(video_episodes)
+
+    def record(states):
+        out = {"stages": states.metrics["stages"], "reward": states.metrics["reward"]}
+        if V:
+            out["frames"] = stack_cameras(states.obs["images"], cams)[:V]
+        return out
+
+    def rollout(params, keys):
+        states = jax.vmap(env.reset)(keys)
+        cstate = controller.start(params, states)
+        if execution.mode == "ensemble":
+            Hc = controller.horizon
+            n = keys.shape[0]
+            acc_w = jnp.zeros((n, Hc), jnp.float32)
+            acc_a = jnp.zeros((n, Hc, env.action_size), jnp.float32)
+
+            def body(carry, t):
+                states, acc_w, acc_a = carry
+                chunk = controller.query(params, cstate, states, t).astype(jnp.float32)
+                w = jnp.exp(-execution.k * t.astype(jnp.float32))
+                acc_w = acc_w + w
+                acc_a = acc_a + w * chunk
+                action = acc_a[:, 0] / acc_w[:, 0:1]
+                states = step(states, action)
+                shift = lambda x: jnp.concatenate([x[:, 1:], jnp.zeros_like(x[:, :1])], axis=1)  # noqa: E731
+                return (states, shift(acc_w), shift(acc_a)), record(states)
+
+            (states, _, _), outs = jax.lax.scan(body, (states, acc_w, acc_a), jnp.arange(T))
+        else:
+            n_exec = min(execution.chunk_steps, controller.horizon)
+            n_outer = math.ceil(T / n_exec)
+
+            def outer(states, i):
+                chunk = controller.query(params, cstate, states, i * n_exec)
+
+                def inner(states, j):
+                    states = step(states, chunk[:, j])
+                    return states, record(states)
+
+                return jax.lax.scan(inner, states, jnp.arange(n_exec))
+
+            states, outs = jax.lax.scan(outer, states, jnp.arange(n_outer))
+            outs = jax.tree.map(lambda x: x.reshape((n_outer * n_exec,) + x.shape[2:])[:T], outs)
+        result = {
+            "stages": outs["stages"].any(axis=0),
+            "max_reward": outs["reward"].max(axis=0),
+            "stage_curve": outs["stages"],
+        }
+        if V:
+            result["frames"] = outs["frames"]
+        return result
+
+    return jax.jit(rollout)
+
+
+def episode_keys(seed: int, n: int) -> jax.Array:
+    """The test episodes: the same N spawn keys for every policy and seed evaluated with ``seed``."""
+    return jax.random.split(jax.random.key(int(seed)), n)
+
+
+def run_episodes(rollout, params, num_episodes: int, batch_size: int, seed: int, progress=None) -> dict:
+    """Runs ``num_episodes`` in chunks of ``batch_size`` (the last chunk padded and trimmed, so one
+    compiled program serves every chunk) -> numpy results concatenated over episodes."""
+    keys = episode_keys(seed, num_episodes)
+    n_chunks = math.ceil(num_episodes / batch_size)
+    outs = []
+    for c in range(n_chunks):
+        k = keys[c * batch_size:(c + 1) * batch_size]
+        valid = k.shape[0]
+        if valid < batch_size:
+            k = jnp.concatenate([k, jnp.repeat(k[-1:], batch_size - valid, axis=0)])
+        out = jax.device_get(rollout(params, k))
+        outs.append({key: (v[:valid] if key in ("stages", "max_reward") else v) for key, v in out.items()})
+        if progress is not None:
+            progress.update(valid)
+    result = {
+        "stages": np.concatenate([o["stages"] for o in outs]),
+        "max_reward": np.concatenate([o["max_reward"] for o in outs]),
+    }
+    if "frames" in outs[0]:
+        result["frames"] = outs[0]["frames"]
+    return result

@@ -1,0 +1,175 @@
+"""Checkpoints of a workdir, and rebuilding a policy from a workdir alone.
+
+Layout of a workdir::
+
+    config.json            the run config (also inside every checkpoint)
+    checkpoints/<step>/    latest checkpoints (orbax): state, data_iter (grain), meta (JSON)
+    best/<step>/           best-validation parameters of every seed (orbax): params, meta
+    metrics.jsonl, tensorboard/
+
+``meta`` holds the config, the normalisation statistics, the seeds and the per-seed best steps, so
+``load_policy(workdir)`` needs no dataset and no training code beyond the model definition.
+A checkpoint step that cannot be read is reported and the next older one is used.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+
+from wavelet_jax.data.stats import NormStats
+
+__all__ = [
+    "CheckpointError",
+    "latest_manager",
+    "best_manager",
+    "restore_latest",
+    "load_meta",
+    "load_policy",
+    "LoadedPolicy",
+]
+
+log = logging.getLogger(__name__)
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint (missing, or every step unreadable)."""
+
+
+def _manager(directory: Path, keep: int, read_only: bool = False) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, create=not read_only, read_only=read_only, enable_async_checkpointing=not read_only
+    )
+    return ocp.CheckpointManager(directory.absolute(), options=options)
+
+
+def latest_manager(workdir: str | os.PathLike, keep: int = 2, read_only: bool = False) -> ocp.CheckpointManager:
+    return _manager(Path(workdir) / "checkpoints", keep, read_only)
+
+
+def best_manager(workdir: str | os.PathLike, read_only: bool = False) -> ocp.CheckpointManager:
+    return _manager(Path(workdir) / "best", 1, read_only)
+
+
+def _try_steps(mngr: ocp.CheckpointManager, restore_fn, what: str):
+    """Restores the newest readable step; reports each unreadable one. -> (step, restored)."""
+    steps = sorted(mngr.all_steps(), reverse=True)
+    if not steps:
+        raise CheckpointError(f"no {what} checkpoints in {mngr.directory}")
+    errors = []
+    for step in steps:
+        try:
+            return step, restore_fn(step)
+        except Exception as e:  # orbax raises many types for a damaged step
+            msg = f"{what} checkpoint step {step} in {mngr.directory} is unreadable ({type(e).__name__}: {e})"
+            log.warning(msg + "; trying an older step")
+            print(f"warning: {msg}; trying an older step", flush=True)
+            errors.append(msg)
+    raise CheckpointError("; ".join(errors))
+
+
+def restore_latest(mngr: ocp.CheckpointManager, abstract_state, data_iter=None):
+    """-> (step, state, meta) of the newest readable checkpoint (restoring ``data_iter`` in place)."""
+    import grain
+
+    def restore(step):
+        items = dict(state=ocp.args.StandardRestore(abstract_state), meta=ocp.args.JsonRestore())
+        if data_iter is not None:
+            items["data_iter"] = grain.checkpoint.CheckpointRestore(data_iter)
+        out = mngr.restore(step, args=ocp.args.Composite(**items))
+        return out["state"], out["meta"]
+
+    step, (state, meta) = _try_steps(mngr, restore, "latest")
+    return step, state, meta
+
+
+def load_meta(workdir: str | os.PathLike) -> dict:
+    """The run's ``config.json`` content (written before training starts)."""
+    path = Path(workdir) / "config.json"
+    if not path.exists():
+        raise CheckpointError(f"{workdir}: not a training workdir (no config.json)")
+    return json.loads(path.read_text())
+
+
+class LoadedPolicy:
+    """A policy rebuilt from a workdir: ``pdef``, per-seed ``variables`` (leading seed axis S),
+    ``stats``, ``config``, the checkpoint ``step`` and which ``seeds`` were loaded."""
+
+    def __init__(self, pdef, variables, stats: NormStats, config, step: int, seeds: Sequence[int], source: str):
+        self.pdef, self.variables, self.stats, self.config = pdef, variables, stats, config
+        self.step, self.seeds, self.source = step, list(seeds), source
+
+    def seed_variables(self, i: int):
+        """Variables of the i-th loaded seed (no seed axis)."""
+        return jax.tree.map(lambda x: x[i], self.variables)
+
+
+def load_policy(
+    workdir: str | os.PathLike, checkpoint: str | int = "best", seeds: Sequence[int] | None = None
+) -> LoadedPolicy:
+    """Rebuilds the policy of a workdir: config + statistics + parameters of ``checkpoint``.
+
+    ``checkpoint``: "best" (best validation, per seed), "latest", or a step number of the latest
+    checkpoints. ``seeds``: indices into the run's seed list (None = all).
+    """
+    from wavelet_jax.train.policies import build_policy
+
+    workdir = Path(workdir)
+    if not workdir.is_dir():
+        raise CheckpointError(f"workdir {workdir} does not exist")
+    meta = load_meta(workdir)
+    config = ml_collections.ConfigDict(meta["config"])
+    pdef = build_policy(config)
+    run_seeds = list(meta["seeds"])
+    index = list(range(len(run_seeds))) if seeds is None else list(seeds)
+    for i in index:
+        if not 0 <= i < len(run_seeds):
+            raise CheckpointError(f"seed index {i} out of range: {workdir} trained {len(run_seeds)} seed(s)")
+
+    if checkpoint == "best":
+        mngr = best_manager(workdir, read_only=True)
+        if not (workdir / "best").exists() or not mngr.all_steps():
+            raise CheckpointError(f"{workdir}: no best checkpoint yet (no validation has run)")
+        step, out = _try_steps(
+            mngr, lambda s: mngr.restore(s, args=ocp.args.Composite(params=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore())), "best"
+        )
+        tree, ck_meta = out["params"], out["meta"]
+    else:
+        mngr = latest_manager(workdir, read_only=True)
+        if not (workdir / "checkpoints").exists() or not mngr.all_steps():
+            raise CheckpointError(f"{workdir}: no checkpoints")
+        if checkpoint == "latest":
+            steps = None
+        else:
+            try:
+                want = int(checkpoint)
+            except (TypeError, ValueError):
+                raise CheckpointError(f"checkpoint must be 'best', 'latest' or a step number, got {checkpoint!r}") from None
+            if want not in mngr.all_steps():
+                raise CheckpointError(f"{workdir}: no checkpoint at step {want}; available: {sorted(mngr.all_steps())}")
+            steps = want
+
+        def restore(s):
+            return mngr.restore(s, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+
+        if steps is None:
+            step, out = _try_steps(mngr, restore, "latest")
+        else:
+            step, out = steps, restore(steps)
+        state, ck_meta = out["state"], out["meta"]
+        tree = {"params": state["params"], "consts": state["consts"]}
+    stats = NormStats.from_dict(ck_meta["stats"])
+    sel = lambda x: np.asarray(x)[np.asarray(index)]  # noqa: E731
+    params = jax.tree.map(sel, tree["params"])
+    consts = jax.tree.map(sel, tree["consts"]) if tree.get("consts") is not None else {}
+    variables = jax.vmap(pdef.variables)(params, consts) if consts else {"params": params}
+    return LoadedPolicy(pdef, variables, stats, config, int(step), [run_seeds[i] for i in index], str(checkpoint))

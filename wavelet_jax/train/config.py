@@ -1,0 +1,95 @@
+"""Checks of a run config, made before any work starts (no data read, nothing compiled)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import ml_collections
+
+__all__ = ["ConfigError", "check_config", "config_fingerprint", "TASKS", "CAMERAS"]
+
+TASKS = ("transfer_cube", "insertion", "transfer_plus", "stack_two_blocks")
+CAMERAS = ("top", "angle", "left_wrist", "right_wrist")
+MIN_IMAGE = 32  # one cell of the stride-32 trunk
+
+
+class ConfigError(ValueError):
+    """A run config that cannot work; the message names the field and the value."""
+
+
+def _positive(config, name: str) -> None:
+    value = config
+    for part in name.split("."):
+        value = value[part]
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or value <= 0:
+        raise ConfigError(f"config.{name} must be a positive number, got {value!r}")
+
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+    """Raises ``ConfigError`` naming the field for: unknown task, policy or camera, non-positive
+    sizes and rates, an image size the model cannot take, a horizon not divisible by 2**S."""
+    if config.task not in TASKS:
+        raise ConfigError(f"config.task = {config.task!r} is not a known task; choose one of {TASKS}")
+    from wavelet_jax.train.policies import POLICIES
+
+    if config.policy not in POLICIES:
+        raise ConfigError(f"config.policy = {config.policy!r} is not one of {sorted(POLICIES)}")
+    cams = tuple(config.cameras)
+    if not cams:
+        raise ConfigError("config.cameras is empty; name at least one of " + ", ".join(CAMERAS))
+    for c in cams:
+        if c not in CAMERAS:
+            raise ConfigError(f"config.cameras contains unknown camera {c!r}; known: {CAMERAS}")
+    if len(set(cams)) != len(cams):
+        raise ConfigError(f"config.cameras {cams} names a camera twice")
+    for name in ("batch_size", "num_steps", "num_seeds", "horizon", "optim.lr", "data.episodes"):
+        _positive(config, name)
+    if config.optim.weight_decay < 0:
+        raise ConfigError(f"config.optim.weight_decay must be >= 0, got {config.optim.weight_decay}")
+    size = tuple(config.image_size)
+    if len(size) != 2 or any((not isinstance(s, int)) or s < MIN_IMAGE for s in size):
+        raise ConfigError(
+            f"config.image_size = {size} cannot be taken by the model: need (height, width), both "
+            f"integers >= {MIN_IMAGE} (the visual trunk has stride 32)"
+        )
+    levels = int(config.model.get("levels", 0)) if config.policy == "wavelet" else 0
+    if levels and config.horizon % (2**levels):
+        raise ConfigError(
+            f"config.horizon = {config.horizon} is not divisible by 2**S = {2**levels} (config.model.levels = {levels})"
+        )
+    if not 0.0 < config.data.val_fraction < 1.0:
+        raise ConfigError(f"config.data.val_fraction must be in (0, 1), got {config.data.val_fraction}")
+    if config.data.get("loader", "grain") not in ("grain", "device"):
+        raise ConfigError(f"config.data.loader must be 'grain' or 'device', got {config.data.loader!r}")
+    if config.get("sharding", "auto") not in ("auto", "seeds", "data"):
+        raise ConfigError(f"config.sharding must be 'auto', 'seeds' or 'data', got {config.sharding!r}")
+    for name in ("log_every", "val_every", "checkpoint_every", "keep_checkpoints"):
+        if int(config[name]) < 0:
+            raise ConfigError(f"config.{name} must be >= 0, got {config[name]}")
+    if int(config.keep_checkpoints) < 1:
+        raise ConfigError(f"config.keep_checkpoints must be >= 1, got {config.keep_checkpoints}")
+    # The model's own checks (dtype, norm, head counts, ...) raise ValueError naming the field.
+    from wavelet_jax.train.policies import build_policy
+
+    try:
+        build_policy(config)
+    except ValueError as e:
+        raise ConfigError(f"config.model: {e}") from e
+    if not math.isfinite(float(config.optim.lr)):
+        raise ConfigError(f"config.optim.lr must be finite, got {config.optim.lr}")
+
+
+# Fields that define what a workdir's checkpoints are; changing them makes a different run.
+_RUN_FIELDS = ("task", "policy", "cameras", "image_size", "horizon", "seed", "num_seeds", "batch_size", "model")
+
+
+def config_fingerprint(config: ml_collections.ConfigDict) -> dict:
+    out = {}
+    for k in _RUN_FIELDS:
+        if k in config:
+            v = config[k]
+            v = v.to_dict() if hasattr(v, "to_dict") else v
+            out[k] = v
+    # A JSON round trip makes tuples and lists compare equal (config.json holds lists).
+    return json.loads(json.dumps(out))

@@ -1,0 +1,403 @@
+"""The training run: ``train_and_evaluate(config, workdir)``.
+
+Sections: config checks -> data (recorded first if missing) -> model and state (``eval_shape``
+before anything is allocated) -> resume from the workdir -> the loop (train step, validation,
+best-parameter tracking, rollout evaluation, checkpoints, metrics) -> final save.
+
+Seeds: the run trains ``config.num_seeds`` seeds ``config.seed, config.seed + 1, ...`` in one
+process; every state leaf carries a leading seed axis and the steps are ``jax.vmap``-ed, so the
+seeds share one compiled program while each seed's parameters, optimizer, PRNG and data order
+depend only on its own seed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+from tqdm.auto import tqdm
+
+from wavelet_jax.data import memory as data_memory
+from wavelet_jax.data import pipeline
+from wavelet_jax.data.stats import load_or_compute_stats, write_json_atomic
+from wavelet_jax.train import checkpoint as ckpt
+from wavelet_jax.train.config import ConfigError, check_config, config_fingerprint
+from wavelet_jax.train.metrics import MetricsWriter
+from wavelet_jax.train.policies import build_policy, zeros_batch
+from wavelet_jax.train.sharding import make_layout
+from wavelet_jax.train.state import (
+    create_train_state,
+    make_eval_step,
+    make_optimizer,
+    make_train_step,
+    update_best,
+)
+
+__all__ = ["train_and_evaluate", "NonFiniteLossError", "ConfigError"]
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or inf; the run stopped and the last good checkpoint is intact."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+
+
+def data_dir_of(config: ml_collections.ConfigDict) -> Path:
+    """``config.data.dir``, or (when empty) ``data/<task>_<H>x<W>_<cameras>``."""
+    if config.data.dir:
+        return Path(config.data.dir)
+    h, w = config.image_size
+    return Path("data") / f"{config.task}_{h}x{w}_{'-'.join(config.cameras)}"
+
+
+def ensure_dataset(config: ml_collections.ConfigDict) -> Path:
+    """The config's dataset directory, recorded with the scripted policy first if it is missing
+    or holds fewer than ``config.data.episodes`` episodes."""
+    from wavelet_jax.data import episodes as ep
+
+    data_dir = data_dir_of(config)
+    have = len(ep.list_episodes(data_dir, require=False)) if data_dir.exists() else 0
+    if have >= config.data.episodes:
+        return data_dir
+    if not config.data.get("record_if_missing", True):
+        raise ConfigError(
+            f"config.data.dir {data_dir} holds {have} episodes, fewer than config.data.episodes = "
+            f"{config.data.episodes}, and config.data.record_if_missing is False"
+        )
+    if jax.process_index() == 0:
+        from envs import record
+
+        print(f"recording {config.data.episodes - have} scripted '{config.task}' episodes into {data_dir}", flush=True)
+        record.record_dataset(
+            task=config.task,
+            out=data_dir,
+            episodes=int(config.data.episodes),
+            seed=int(config.data.record_seed),
+            image_size=tuple(config.image_size),
+            cameras=tuple(config.cameras),
+            batch_size=int(config.data.record_batch),
+            resume=True,
+            env_overrides=dict(config.env.to_dict()) if "env" in config else {},
+        )
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("dataset recorded")
+    return data_dir
+
+
+def _loader_kwargs(config) -> dict:
+    return dict(
+        val_fraction=float(config.data.val_fraction),
+        split_seed=int(config.data.split_seed),
+        image_size=tuple(config.image_size),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _seed_keys(seeds) -> jax.Array:
+    return jnp.stack([jax.random.key_data(jax.random.key(int(s))) for s in seeds])
+
+
+def _data_keys(seeds) -> jax.Array:
+    # A stream separate from the init/dropout keys: the device sampler's key of step t is
+    # fold_in(data_key, t).
+    return jnp.stack([jax.random.key_data(jax.random.fold_in(jax.random.key(int(s)), 0x0DA7A)) for s in seeds])
+
+
+def _host(tree) -> Any:
+    return jax.tree.map(lambda x: np.asarray(jax.device_get(x)), tree)
+
+
+def _meta(config, stats, seeds, extra=None) -> dict:
+    out = {"config": config.to_dict(), "stats": stats.to_dict(), "seeds": list(seeds)}
+    out.update(extra or {})
+    return json.loads(json.dumps(out, default=_json_default))
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.ndarray,)):
+        return o.tolist()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _write_config(workdir: Path, config, stats, seeds) -> None:
+    """Writes ``config.json`` (atomically); an existing one must describe the same run."""
+    path = workdir / "config.json"
+    meta = _meta(config, stats, seeds)
+    if path.exists():
+        old = json.loads(path.read_text())
+        old_fp = config_fingerprint(ml_collections.ConfigDict(old["config"]))
+        new_fp = config_fingerprint(config)
+        if old_fp != new_fp:
+            diff = sorted(k for k in set(old_fp) | set(new_fp) if old_fp.get(k) != new_fp.get(k))
+            raise ConfigError(
+                f"workdir {workdir} holds a run with a different config (fields {diff}); "
+                "use another --workdir or the same config"
+            )
+    if jax.process_index() == 0:
+        write_json_atomic(path, meta)
+
+
+def _init_distributed(config) -> None:
+    dist = config.get("distributed")
+    if dist is None or not dist.get("enabled", False):
+        return
+    kwargs = {}
+    for k in ("coordinator_address", "num_processes", "process_id"):
+        v = dist.get(k)
+        if v not in (None, "", -1):
+            kwargs[k] = v
+    jax.distributed.initialize(**kwargs)
+
+
+# --------------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------------
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+    """Trains (or resumes) the run of ``config`` in ``workdir``; returns a summary dict.
+
+    Raises ``ConfigError`` (before any work) for a bad config, ``NonFiniteLossError`` when the
+    loss stops being finite (the last good checkpoint stays intact).
+    """
+    check_config(config)
+    _init_distributed(config)
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    seeds = [int(config.seed) + i for i in range(int(config.num_seeds))]
+    S, B, H = len(seeds), int(config.batch_size), int(config.horizon)
+    cameras = tuple(config.cameras)
+
+    # ---- data --------------------------------------------------------------------------------
+    data_dir = ensure_dataset(config)
+    train_infos = pipeline.select_episodes(data_dir, cameras, "train", **_loader_kwargs(config))
+    stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
+    _write_config(workdir, config, stats, seeds)
+
+    # ---- model, optimizer, abstract state ------------------------------------------------------
+    pdef = build_policy(config)
+    example = zeros_batch(config, 1)
+    abstract_vars = jax.eval_shape(pdef.init, jax.random.key(0), example)
+    tx = make_optimizer(config, pdef.trainable(abstract_vars))
+    pretrained = None
+    if config.get("pretrained") is not None and any(config.pretrained.values()):
+        from wavelet_jax.train.pretrained import load_pretrained
+
+        pretrained = load_pretrained(config, abstract_vars)
+
+    def init_one(key_data):
+        key = jax.random.wrap_key_data(key_data)
+        variables = None
+        if pretrained is not None:
+            variables = pdef.init(jax.random.fold_in(key, 1), example)
+            variables = pretrained(variables)
+        return create_train_state(pdef, tx, key, example, variables=variables)
+
+    layout = make_layout(S, B, config.get("sharding", "auto") if jax.process_count() == 1 else "data")
+    keys = _seed_keys(seeds)
+    abstract_state = jax.eval_shape(jax.vmap(init_one), keys)
+    state_sharding = jax.tree.map(lambda _: layout.state, abstract_state)
+    abstract_state = jax.tree.map(
+        lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract_state, state_sharding
+    )
+
+    # ---- input -----------------------------------------------------------------------------------
+    on_device = config.data.get("loader", "grain") == "device"
+    nproc, pid = jax.process_count(), jax.process_index()
+    if on_device:
+        arrays = data_memory.load_arrays(data_dir, cameras, "train", **_loader_kwargs(config))
+        arrays = jax.device_put(arrays, layout.replicated)
+        data_keys = jax.device_put(_data_keys(seeds), layout.state)
+        data_iter = None
+    else:
+        data_iter = pipeline.make_loader(
+            data_dir, cameras, H, B // nproc, seed=seeds, split="train",
+            num_workers=int(config.data.num_workers), shard=(pid, nproc) if nproc > 1 else None,
+            **_loader_kwargs(config),
+        )
+
+    # ---- resume or start -------------------------------------------------------------------
+    mngr = ckpt.latest_manager(workdir, keep=int(config.keep_checkpoints))
+    best_mngr = ckpt.best_manager(workdir)
+    if mngr.all_steps():
+        step0, state, _ = ckpt.restore_latest(mngr, abstract_state, data_iter)
+        print(f"resuming {workdir} from step {step0}", flush=True)
+    else:
+        step0 = 0
+        state = jax.jit(jax.vmap(init_one), out_shardings=state_sharding)(keys)
+    start_step = int(step0)
+
+    # ---- compiled steps --------------------------------------------------------------------
+    one_step = make_train_step(pdef, tx, stats, nan_at_step=int(config.get("debug_nan_at_step", -1)))
+    if on_device:
+        def step_fn(state, data_keys, arrays):
+            bkeys = jax.vmap(lambda k, t: jax.random.fold_in(jax.random.wrap_key_data(k), t))(data_keys, state.step)
+            batch = jax.vmap(data_memory.sample_batch, in_axes=(0, None, None, None))(bkeys, arrays, B, H)
+            batch = jax.lax.with_sharding_constraint(batch, layout.batch)
+            return jax.vmap(one_step)(state, batch)
+
+        train_step = jax.jit(step_fn, in_shardings=(state_sharding, layout.state, layout.replicated),
+                             out_shardings=(state_sharding, None), donate_argnums=0)
+    else:
+        train_step = jax.jit(jax.vmap(one_step), in_shardings=(state_sharding, layout.batch),
+                             out_shardings=(state_sharding, None), donate_argnums=0)
+    eval_step = jax.jit(jax.vmap(make_eval_step(pdef, stats), in_axes=(0, None)))
+    best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
+
+    writer = MetricsWriter(workdir, start_step)
+    num_steps = int(config.num_steps)
+    log_every = max(1, int(config.log_every))
+    val_every = int(config.val_every)
+    ckpt_every = int(config.checkpoint_every)
+    eval_every = int(config.eval.every) if "eval" in config else 0
+    last_saved = start_step if mngr.all_steps() else None
+
+    def meta(extra=None):
+        return _meta(config, stats, seeds, extra)
+
+    def save_latest(step):
+        items = dict(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta({"step": step})))
+        if data_iter is not None:
+            import grain
+
+            items["data_iter"] = grain.checkpoint.CheckpointSave(data_iter)
+        mngr.save(step, args=ocp.args.Composite(**items), force=True)
+
+    def validate(step):
+        nonlocal state
+        val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **_loader_kwargs(config))
+        l1_sum = np.zeros(S)
+        count = np.zeros(S)
+        limit = int(config.val_batches)
+        for i, vb in enumerate(val_ds):
+            if limit and i >= limit:
+                break
+            out = _host(eval_step(state, jax.device_put(vb, layout.replicated)))
+            l1_sum += out["l1_sum"]
+            count += out["count"]
+        if not count.any():
+            raise ConfigError(f"{data_dir}: the validation split yields no batch of {B}")
+        val = l1_sum / np.maximum(count, 1)
+        prev_best = _host(state.best_val)
+        state = best_step_fn(state, jnp.asarray(val, jnp.float32))
+        improved = val < prev_best
+        writer.write(step, "val", {"l1": val, "best_l1": np.minimum(val, prev_best)})
+        if improved.any():
+            best = {"params": state.best_params, "consts": state.consts}
+            best_mngr.save(step, args=ocp.args.Composite(
+                params=ocp.args.StandardSave(best),
+                meta=ocp.args.JsonSave(meta({"best_step": _host(state.best_step).tolist(),
+                                             "best_val": _host(state.best_val).tolist()})),
+            ), force=True)
+        return val
+
+    pending: list[tuple[int, Any]] = []
+    t_last, steps_last = time.time(), start_step
+
+    def flush(step):
+        """Fetches the metrics of the steps since the last flush; stops on a non-finite loss."""
+        nonlocal t_last, steps_last
+        if not pending:
+            return
+        rows = [(s, _host(m)) for s, m in pending]
+        pending.clear()
+        for s, m in rows:
+            bad = ~np.isfinite(m["loss"])
+            if bad.any():
+                mngr.wait_until_finished()
+                good = f"step {last_saved}" if last_saved is not None else "none yet"
+                raise NonFiniteLossError(
+                    f"non-finite loss {m['loss'].tolist()} at step {s} (seeds {[seeds[i] for i in np.flatnonzero(bad)]}); "
+                    f"the run stopped. Last good checkpoint in {workdir / 'checkpoints'}: {good}"
+                )
+        mean = {k: np.mean([m[k] for _, m in rows], axis=0) for k in rows[-1][1]}
+        now = time.time()
+        sps = (step - steps_last) / max(now - t_last, 1e-9)
+        t_last, steps_last = now, step
+        writer.write(step, "train", dict(mean, steps_per_sec=sps))
+        return mean, sps
+
+    pbar = tqdm(total=num_steps, initial=start_step, desc=f"train {config.task}", unit="step",
+                disable=jax.process_index() != 0 or not config.get("progress", True), dynamic_ncols=True)
+    step = start_step
+    try:
+        while step < num_steps:
+            if on_device:
+                state, m = train_step(state, data_keys, arrays)
+            else:
+                state, m = train_step(state, layout.put_batch(next(data_iter)))
+            step += 1
+            pending.append((step, m))
+            pbar.update(1)
+            boundary = step == num_steps
+            do_val = val_every > 0 and (step % val_every == 0 or boundary)
+            do_ckpt = (ckpt_every > 0 and step % ckpt_every == 0) or boundary
+            do_eval = eval_every > 0 and (step % eval_every == 0 or boundary)
+            if step % log_every == 0 or do_val or do_ckpt or do_eval:
+                out = flush(step)
+                if out:
+                    mean, sps = out
+                    pbar.set_postfix(loss=f"{float(np.mean(mean['loss'])):.4f}", sps=f"{sps:.2f}")
+            if do_val:
+                val = validate(step)
+                pbar.set_postfix(loss=f"{float(np.mean(mean['loss'])):.4f}", val=f"{float(np.mean(val)):.4f}")
+            if do_eval:
+                _rollout_eval(config, pdef, state, stats, step, writer)
+            if do_ckpt:
+                save_latest(step)
+                last_saved = step
+    finally:
+        pbar.close()
+        mngr.wait_until_finished()
+        best_mngr.wait_until_finished()
+        writer.close()
+        if data_iter is not None and hasattr(data_iter, "close"):
+            data_iter.close()
+
+    summary = {
+        "workdir": str(workdir),
+        "steps": step,
+        "seeds": seeds,
+        "best_val_l1": _host(state.best_val).tolist(),
+        "best_step": _host(state.best_step).tolist(),
+        "wall_time_s": time.time() - t_start,
+    }
+    if jax.process_index() == 0:
+        write_json_atomic(workdir / "summary.json", summary)
+    return summary
+
+
+def _rollout_eval(config, pdef, state, stats, step, writer) -> None:
+    """Success rates of the current parameters in the simulator (``config.eval``)."""
+    from wavelet_jax.evaluation import harness
+
+    result = harness.evaluate_state(config, pdef, state, stats)
+    writer.write(step, "eval", result)

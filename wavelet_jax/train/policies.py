@@ -1,0 +1,156 @@
+"""Policy adapters: one small object per policy family that training and evaluation drive.
+
+Training and evaluation never call a Linen module directly; they go through a ``PolicyDef``:
+
+  variables = pdef.init(key, example_batch)             # {"params": ..., maybe "batch_stats": ...}
+  loss, metrics = pdef.loss(params, consts, batch, key, train=True)   # batch already normalised
+  memory = pdef.encode_world(variables, backgrounds)    # once per rollout
+  actions = pdef.act(variables, images, qpos, memory)   # every control step, [B, H, D] normalised
+
+``consts`` holds what the loss needs besides the trained parameters: the non-trained collections
+(frozen BatchNorm statistics) and the world-prior reference ``bg_init`` (theta_bg^(0)).
+New policy families (the ACT baseline) register themselves in ``POLICIES``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from wavelet_jax import losses
+from wavelet_jax.models.common import trainable_mask
+from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
+
+__all__ = ["PolicyDef", "WaveletPolicyDef", "POLICIES", "build_policy", "model_config_from"]
+
+FROZEN_COLLECTIONS = ("batch_stats",)
+
+
+def model_config_from(config: ml_collections.ConfigDict) -> dict[str, Any]:
+    """The model fields of a run config with the run-level sizes filled in.
+
+    ``config.model`` carries the architecture; image size, camera count and horizon live once at
+    the top level of a run config (they also size the data and the env) and are copied in here.
+    """
+    d = dict(config.model.to_dict())
+    d["image_size"] = tuple(config.image_size)
+    d["num_cameras"] = len(config.cameras)
+    d["horizon"] = int(config.horizon)
+    return d
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyDef:
+    """Interface shared by every policy family (see the module docstring)."""
+
+    name: str
+
+    def init(self, key: jax.Array, batch: Mapping[str, jax.Array]) -> dict:
+        raise NotImplementedError
+
+    def loss(self, params, consts, batch, key, train: bool = True):
+        raise NotImplementedError
+
+    def encode_world(self, variables, backgrounds):
+        raise NotImplementedError
+
+    def act(self, variables, images, qpos, memory):
+        raise NotImplementedError
+
+    def consts(self, variables) -> dict:
+        """Non-trained values the loss needs (frozen collections, references)."""
+        return {k: v for k, v in variables.items() if k in FROZEN_COLLECTIONS}
+
+    def trainable(self, variables) -> Any:
+        """A bool pytree over ``variables["params"]``: False for parameters that must not change
+        (frozen-BatchNorm scale/bias)."""
+        return trainable_mask(variables)
+
+    def variables(self, params, consts) -> dict:
+        out = {"params": params}
+        out.update({k: v for k, v in consts.items() if k in FROZEN_COLLECTIONS})
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class WaveletPolicyDef(PolicyDef):
+    """The Wavelet Policy: masked L1 on the chunk + lambda_wpa * WPA on the background encoder."""
+
+    cfg: PolicyConfig = None
+    wpa_weight: float = losses.LAMBDA_WPA
+    rho_l: float = losses.RHO_L
+    rho_u: float = losses.RHO_U
+
+    @property
+    def module(self) -> WaveletPolicy:
+        return WaveletPolicy(self.cfg)
+
+    def init(self, key, batch):
+        pkey, dkey = jax.random.split(key)
+        return self.module.init(
+            {"params": pkey, "dropout": dkey}, batch["images"], batch["qpos"], batch["background"], train=False
+        )
+
+    def consts(self, variables):
+        out = super().consts(variables)
+        if self.cfg.use_wpm:
+            # theta_bg^(0): the background encoder as initialised (or as imported), the WPA reference.
+            out["bg_init"] = losses.background_params(variables["params"])
+        return out
+
+    def loss(self, params, consts, batch, key, train=True):
+        variables = self.variables(params, consts)
+        pred = self.module.apply(
+            variables, batch["images"], batch["qpos"], batch["background"], train=train,
+            rngs={"dropout": key} if train else None,
+        )
+        return losses.policy_loss(
+            pred, batch["actions"], batch["is_pad"], params, consts.get("bg_init"),
+            lambda_wpa=self.wpa_weight, rho_l=self.rho_l, rho_u=self.rho_u,
+        )
+
+    def encode_world(self, variables, backgrounds):
+        return self.module.apply(variables, backgrounds, method="encode_world")
+
+    def act(self, variables, images, qpos, memory):
+        return self.module.apply(variables, images, qpos, memory, method="act")
+
+def _build_wavelet(config: ml_collections.ConfigDict) -> WaveletPolicyDef:
+    loss = config.get("loss", ml_collections.ConfigDict())
+    return WaveletPolicyDef(
+        name="wavelet",
+        cfg=PolicyConfig.from_dict(model_config_from(config)),
+        wpa_weight=float(loss.get("wpa_weight", losses.LAMBDA_WPA)),
+        rho_l=float(loss.get("rho_l", losses.RHO_L)),
+        rho_u=float(loss.get("rho_u", losses.RHO_U)),
+    )
+
+
+POLICIES: dict[str, Callable[[ml_collections.ConfigDict], PolicyDef]] = {"wavelet": _build_wavelet}
+
+
+def build_policy(config: ml_collections.ConfigDict) -> PolicyDef:
+    """The ``PolicyDef`` named by ``config.policy`` (``wavelet`` or ``act``)."""
+    name = config.get("policy", "wavelet")
+    if name not in POLICIES:
+        raise ValueError(f"config.policy = {name!r} is not one of {sorted(POLICIES)}")
+    return POLICIES[name](config)
+
+
+def zeros_batch(config: ml_collections.ConfigDict, batch_size: int = 1) -> dict[str, jax.Array]:
+    """A batch of zeros with the shapes of ``config`` (for init and eval_shape)."""
+    h, w = config.image_size
+    c = len(config.cameras)
+    d = int(config.model.action_dim)
+    return {
+        "images": jnp.zeros((batch_size, c, h, w, 3), jnp.uint8),
+        "background": jnp.zeros((batch_size, c, h, w, 3), jnp.uint8),
+        "qpos": jnp.zeros((batch_size, int(config.model.qpos_dim)), jnp.float32),
+        "actions": jnp.zeros((batch_size, int(config.horizon), d), jnp.float32),
+        "is_pad": jnp.zeros((batch_size, int(config.horizon)), bool),
+    }

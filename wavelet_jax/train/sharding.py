@@ -1,0 +1,67 @@
+"""Placement of the train state and batches on the devices (jax.sharding).
+
+One mesh axis, ``"data"``, over all devices (of all processes). Two layouts:
+
+* seed-sharded (``num_seeds`` a multiple of the device count): every state leaf has a leading
+  seed axis S; seeds are split over the devices and each device trains its seeds on its own;
+* data-parallel (otherwise): the state is replicated and the batch axis B is split; XLA inserts
+  the gradient all-reduce.
+
+Batches arrive from the host as [S, B, ...]. With several processes each process holds its own
+slice of the global batch (``process_batch_slice``) and the global array is assembled with
+``jax.make_array_from_process_local_data``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+__all__ = ["Layout", "make_layout"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    mesh: Mesh
+    mode: str  # "seeds" | "data"
+
+    @property
+    def num_devices(self) -> int:
+        return self.mesh.devices.size
+
+    @property
+    def state(self) -> NamedSharding:
+        return NamedSharding(self.mesh, P("data") if self.mode == "seeds" else P())
+
+    @property
+    def batch(self) -> NamedSharding:
+        return NamedSharding(self.mesh, P("data") if self.mode == "seeds" else P(None, "data"))
+
+    @property
+    def replicated(self) -> NamedSharding:
+        return NamedSharding(self.mesh, P())
+
+    def put_batch(self, batch: dict) -> dict:
+        """Host batch (this process's part) -> global device arrays."""
+        if jax.process_count() == 1:
+            return jax.device_put(batch, self.batch)
+        return {k: jax.make_array_from_process_local_data(self.batch, np.asarray(v)) for k, v in batch.items()}
+
+
+def make_layout(num_seeds: int, batch_size: int, mode: str = "auto") -> Layout:
+    """``mode``: "auto" (seeds if they divide over the devices, else data), "seeds" or "data"."""
+    devices = np.asarray(jax.devices())
+    n = devices.size
+    mesh = Mesh(devices, ("data",))
+    if mode == "auto":
+        mode = "seeds" if n > 1 and num_seeds % n == 0 else "data"
+    if mode == "seeds" and num_seeds % n:
+        raise ValueError(f"sharding='seeds': num_seeds {num_seeds} is not divisible by the {n} devices")
+    if mode == "data" and batch_size % n:
+        raise ValueError(f"sharding='data': batch_size {batch_size} is not divisible by the {n} devices")
+    if mode not in ("seeds", "data"):
+        raise ValueError(f"sharding must be 'auto', 'seeds' or 'data', got {mode!r}")
+    return Layout(mesh, mode)

@@ -1,0 +1,145 @@
+"""Train state, optimizer, and the pure training / validation steps.
+
+Every function here works on ONE seed; seed-parallel runs ``jax.vmap`` them over a leading seed
+axis S of the state and the batch (see ``loop.py``), so S seeds cost one compiled program.
+
+  state = create_train_state(pdef, config, key, example_batch)
+  state, metrics = train_step(state, batch)          # batch: raw values, normalised inside
+  metrics = eval_step(state, batch)                  # deterministic (no dropout)
+  state = update_best(state, val_loss)               # best-validation parameters, on device
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+
+from wavelet_jax.data.stats import NormStats
+from wavelet_jax.train.policies import PolicyDef
+
+__all__ = ["TrainState", "make_optimizer", "create_train_state", "make_train_step", "make_eval_step", "update_best"]
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a run needs to continue bit-identically (checkpointed as one pytree).
+
+    ``rng`` is a raw uint32[2] key: the dropout key of step t is ``fold_in(rng, t)``, so a resumed
+    run draws exactly the keys an uninterrupted one would. ``consts`` holds frozen collections and
+    the WPA reference theta_bg^(0). ``best_*`` track the best validation loss and its parameters.
+    """
+
+    step: jax.Array  # int32 []
+    params: Any
+    opt_state: Any
+    consts: Any
+    rng: jax.Array  # uint32 [2]
+    best_params: Any
+    best_val: jax.Array  # float32 [] (inf before the first validation)
+    best_step: jax.Array  # int32 [] (-1 before the first validation)
+
+
+def make_optimizer(config: ml_collections.ConfigDict, trainable) -> optax.GradientTransformation:
+    """AdamW (paper: lr 1e-4, weight decay 1e-4) with optional warm-up, cosine decay and clipping;
+    parameters marked False in ``trainable`` (frozen BatchNorm) get exactly zero updates."""
+    o = config.optim
+    steps = int(config.num_steps)
+    warmup = int(o.get("warmup_steps", 0))
+    if o.get("schedule", "constant") == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(0.0, o.lr, max(warmup, 1), max(steps, warmup + 1), o.lr * o.get("final_lr_ratio", 0.0))
+    elif warmup > 0:
+        lr = optax.join_schedules([optax.linear_schedule(0.0, o.lr, warmup), optax.constant_schedule(o.lr)], [warmup])
+    else:
+        lr = o.lr
+    tx = optax.adamw(lr, b1=o.get("b1", 0.9), b2=o.get("b2", 0.999), eps=o.get("eps", 1e-8), weight_decay=o.weight_decay)
+    if o.get("grad_clip", 0.0) and o.grad_clip > 0:
+        tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
+    labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable)
+    return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+
+
+def create_train_state(
+    pdef: PolicyDef, tx: optax.GradientTransformation, key: jax.Array, example_batch, variables=None
+) -> TrainState:
+    """A fresh state from ``key`` (parameter init key and the run's dropout root key).
+
+    ``variables`` (e.g. with imported ImageNet weights) replaces the random initialisation.
+    """
+    init_key, rng = jax.random.split(key)
+    if variables is None:
+        variables = pdef.init(init_key, example_batch)
+    params = variables["params"]
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        opt_state=tx.init(params),
+        consts=pdef.consts(variables),
+        rng=jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng,
+        best_params=params,
+        best_val=jnp.full((), jnp.inf, jnp.float32),
+        best_step=jnp.full((), -1, jnp.int32),
+    )
+
+
+def normalize_batch(stats: NormStats, batch) -> dict:
+    out = dict(batch)
+    out["qpos"] = stats.normalize_qpos(batch["qpos"])
+    out["actions"] = stats.normalize_actions(batch["actions"])
+    return out
+
+
+def make_train_step(
+    pdef: PolicyDef, tx: optax.GradientTransformation, stats: NormStats, nan_at_step: int = -1
+) -> Callable:
+    """``train_step(state, batch) -> (state, metrics)`` for one seed (pure; jit/vmap it).
+
+    ``nan_at_step`` >= 0 poisons the loss at that step: a fault-injection hook used by the tests
+    of the non-finite-loss guard.
+    """
+
+    def train_step(state: TrainState, batch):
+        key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+        nb = normalize_batch(stats, batch)
+
+        def loss_fn(params):
+            loss, metrics = pdef.loss(params, state.consts, nb, key, train=True)
+            if nan_at_step >= 0:
+                loss = jnp.where(state.step == nan_at_step, jnp.nan, loss)
+            return loss, metrics
+
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return train_step
+
+
+def make_eval_step(pdef: PolicyDef, stats: NormStats) -> Callable:
+    """``eval_step(state, batch) -> {"l1_sum", "count"}``: deterministic L1 of the current params."""
+
+    def eval_step(state: TrainState, batch):
+        nb = normalize_batch(stats, batch)
+        _, metrics = pdef.loss(state.params, state.consts, nb, jax.random.key(0), train=False)
+        n = jnp.asarray(batch["qpos"].shape[0], jnp.float32)
+        return {"l1_sum": metrics["l1"] * n, "count": n}
+
+    return eval_step
+
+
+def update_best(state: TrainState, val_loss: jax.Array) -> TrainState:
+    """Keeps the parameters of the lowest validation loss so far (ties keep the earlier step)."""
+    better = val_loss < state.best_val
+    pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+    return state.replace(
+        best_params=jax.tree.map(pick, state.params, state.best_params),
+        best_val=jnp.where(better, val_loss, state.best_val),
+        best_step=jnp.where(better, state.step, state.best_step),
+    )
