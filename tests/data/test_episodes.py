@@ -93,6 +93,9 @@ def test_leftover_temp_file_is_ignored_and_reported(tmp_path):
         f.create_dataset("observations/qpos", data=qpos)
     assert not fnmatch.fnmatch(tmp.name, "episode_*.hdf5")  # ACT's own glob skips it too
     assert ep.find_temp_files(tmp_path) == [tmp]
+    assert ep.remove_temp_files(tmp_path) == [tmp] and not tmp.exists()
+    with h5py.File(tmp, "w") as f:
+        f.create_dataset("observations/qpos", data=qpos)
     with pytest.warns(UserWarning, match=r"\.episode_2\.hdf5\.0123abcd\.tmp"):
         names = [p.name for p in ep.list_episodes(tmp_path)]
     assert names == ["episode_0.hdf5", "episode_1.hdf5"]

@@ -223,3 +223,26 @@ def test_handles_open_lazily_and_cache_is_bounded(tmp_path):
     src.close()
     clone.close()
     assert len(src._open) == 0
+
+
+def test_compressed_and_contiguous_image_datasets_read_the_same(tmp_path):
+    """Filtered or unchunked image datasets take h5py's general read path; values are identical."""
+    import h5py
+
+    from tests.data.synthetic import episode_arrays
+
+    for e, comp in enumerate(("gzip", "lzf")):
+        qpos, qvel, action, images, bg = episode_arrays(e, 9, ("top",), (32, 32))
+        ep.write_episode(ep.episode_path(tmp_path, e), qpos=qpos, qvel=qvel, action=action,
+                         images=images, background=bg, compression=comp)
+    _, _, images = write_act_file(tmp_path / "episode_2.hdf5", 2, 9)
+    with h5py.File(tmp_path / "episode_2.hdf5", "a") as f:  # rewrite the frames unchunked
+        del f["observations/images/top"]
+        f.create_dataset("observations/images/top", data=images["top"], chunks=None)
+    src = pl.make_source(tmp_path, ["top"], horizon=4, split="all")
+    for e in range(3):
+        want = ep.read_episode(tmp_path / f"episode_{e}.hdf5").images["top"]
+        batch = src.read([(e, t) for t in range(9)])
+        np.testing.assert_array_equal(batch["images"][:, 0], want)
+        assert src._open[e].raw == [False]
+    src.close()

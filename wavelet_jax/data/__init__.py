@@ -9,9 +9,9 @@ import importlib
 _EXPORTS = {
     "episodes": (
         "EpisodeError", "Episode", "EpisodeInfo", "episode_path", "write_episode", "list_episodes",
-        "find_temp_files", "read_episode", "validate_episode", "validate_dataset",
+        "find_temp_files", "remove_temp_files", "read_episode", "validate_episode", "validate_dataset",
     ),
-    "stats": ("NormStats", "normalize", "unnormalize", "compute_stats", "load_or_compute_stats"),
+    "stats": ("NormStats", "normalize", "unnormalize", "compute_stats", "load_or_compute_stats", "load_split_stats"),
     "pipeline": (
         "EpisodeSource", "split_episodes", "select_episodes", "make_source", "make_dataset",
         "make_loader", "make_train_dataset", "make_val_dataset",

@@ -214,6 +214,14 @@ def find_temp_files(data_dir: str | os.PathLike) -> list[Path]:
     return sorted(p for p in data_dir.iterdir() if TEMP_PATTERN.match(p.name))
 
 
+def remove_temp_files(data_dir: str | os.PathLike) -> list[Path]:
+    """Deletes leftover temporary files (``--resume``); returns what was removed."""
+    temps = find_temp_files(data_dir)
+    for p in temps:
+        p.unlink(missing_ok=True)
+    return temps
+
+
 def list_episodes(data_dir: str | os.PathLike, *, require: bool = True) -> list[Path]:
     """``episode_{i}.hdf5`` files of ``data_dir`` in numeric order of i.
 

@@ -2,9 +2,11 @@
 
 Data flow::
 
-    episode files --validate--> EpisodeSource (len = sum of episode lengths, item = one (episode, t))
+    episode files --validate--> EpisodeSource (len N = sum of episode lengths, item = one (episode, t))
+    MapDataset.range(N)
       train: .shuffle(derived seed) .repeat() .batch(B, drop_remainder)   (infinite, reshuffled per epoch)
       val:   .shuffle(split-derived seed) .batch(B, drop_remainder)       (one pass, fixed order)
+      .map(EpisodeSource.read_batch)       (index batch [B] -> batch dict, read into the batch arrays)
       -> .to_iter_dataset(ReadOptions) [-> .mp_prefetch(num_workers)] -> iterator
 
 A sample is every valid timestep of every episode with equal weight (the same distribution as the
@@ -27,7 +29,8 @@ position in that stream, so ``grain.checkpoint.CheckpointSave/CheckpointRestore`
 Seed-parallel training: pass ``seed=[s0, s1, ...]`` and every batch gains a leading seed axis
 [S, B, ...]; slice s is exactly the batch that a loader with ``seed=s_s`` yields at that step (one
 grain element zips the S per-seed batched datasets), so each seed's data order depends only on its
-own seed, and checkpointing stays one grain iterator state.
+own seed, and checkpointing stays one grain iterator state. (S separate iterators would each need
+their own checkpoint entry and worker pool; the zip needs neither.)
 """
 
 from __future__ import annotations
@@ -109,6 +112,12 @@ class _OpenEpisode:
         self.file = h5py.File(info.path, "r")
         try:
             self.frames = [self.file[f"{ep.IMAGES}/{c}"] for c in cameras]
+            # Unfiltered one-frame chunks (ACT's and our default layout) are read as raw chunk
+            # bytes, about twice as fast as h5py's selection machinery.
+            frame_chunk = (1, *info.image_size, 3)
+            self.raw = [
+                d.chunks == frame_chunk and d.id.get_create_plist().get_nfilters() == 0 for d in self.frames
+            ]
             self.qpos = self.file[ep.QPOS][()].astype(np.float32)
             self.action = self.file[ep.ACTION][()].astype(np.float32)
             if info.has_background:
@@ -119,6 +128,14 @@ class _OpenEpisode:
         except BaseException:
             self.file.close()
             raise
+
+    def read_frame(self, c: int, t: int, out: np.ndarray) -> None:
+        """Frame t of camera position c into out [H, W, 3]."""
+        if self.raw[c]:
+            _, buf = self.frames[c].id.read_direct_chunk((t, 0, 0, 0))
+            out[...] = np.frombuffer(buf, np.uint8).reshape(out.shape)
+        else:
+            out[...] = self.frames[c][t]
 
     def close(self):
         self.file.close()
@@ -209,25 +226,42 @@ class EpisodeSource:
             old.close()
         return entry
 
-    def sample(self, e: int, t: int) -> dict[str, np.ndarray]:
-        """The sample of episode position ``e`` at timestep ``t``."""
-        T = int(self.lengths[e])
-        if not 0 <= t < T:
-            raise IndexError(f"{self.infos[e].path}: timestep {t} out of range [0, {T})")
-        H = self.horizon
+    def _empty_batch(self, B: int) -> dict[str, np.ndarray]:
+        C, (H, W), first = len(self.cameras), self.infos[0].image_size, self.infos[0]
+        return {
+            "images": np.empty((B, C, H, W, 3), np.uint8),
+            "background": np.empty((B, C, H, W, 3), np.uint8),
+            "qpos": np.empty((B, first.qpos_dim), np.float32),
+            "actions": np.zeros((B, self.horizon, first.action_dim), np.float32),
+            "is_pad": np.empty((B, self.horizon), bool),
+        }
+
+    def read(self, pairs: Sequence[tuple[int, int]]) -> dict[str, np.ndarray]:
+        """The batch dict of (episode position, t) pairs, read straight into the batch arrays."""
+        out = self._empty_batch(len(pairs))
+        steps = np.arange(self.horizon)
         with self._lock:  # h5py serialises reads anyway; the lock guards the handle cache
-            entry = self._episode(e)
-            images = np.stack([d[t] for d in entry.frames])
-            n = min(H, T - t)
-            actions = np.zeros((H, entry.action.shape[1]), np.float32)
-            actions[:n] = entry.action[t : t + n]
-            return {
-                "images": images,
-                "background": entry.background,
-                "qpos": entry.qpos[t].copy(),
-                "actions": actions,
-                "is_pad": np.arange(H) >= n,
-            }
+            for b, (e, t) in enumerate(pairs):
+                T = int(self.lengths[e])
+                if not 0 <= t < T:
+                    raise IndexError(f"{self.infos[e].path}: timestep {t} out of range [0, {T})")
+                entry = self._episode(e)
+                for c in range(len(self.cameras)):
+                    entry.read_frame(c, t, out["images"][b, c])
+                out["background"][b] = entry.background
+                out["qpos"][b] = entry.qpos[t]
+                n = min(self.horizon, T - t)
+                out["actions"][b, :n] = entry.action[t : t + n]
+                out["is_pad"][b] = steps >= n
+        return out
+
+    def read_batch(self, indices: Any) -> dict[str, np.ndarray]:
+        """The batch dict of flat sample indices [B] (what the pipeline maps over index batches)."""
+        return self.read([self.locate(i) for i in np.asarray(indices).reshape(-1)])
+
+    def sample(self, e: int, t: int) -> dict[str, np.ndarray]:
+        """The sample of episode position ``e`` at timestep ``t`` (batch dict without the B axis)."""
+        return {k: v[0] for k, v in self.read([(e, t)]).items()}
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         return self.sample(*self.locate(index))
@@ -258,8 +292,19 @@ def shuffle_seed(seed: int, stream: int = 0) -> int:
 _TRAIN_STREAM, _VAL_STREAM = 0x7261696E, 0x76616C  # fixed salts: train shuffles vs the val order
 
 
-def _stack_seeds(batches: tuple[dict[str, np.ndarray], ...]) -> dict[str, np.ndarray]:
-    return {k: np.stack([b[k] for b in batches]) for k in batches[0]}
+class _BatchReader:
+    """grain map: flat sample indices [B] or [S, B] -> batch dict with the same leading axes."""
+
+    def __init__(self, source: EpisodeSource):
+        self.source = source
+
+    def __call__(self, indices: np.ndarray) -> dict[str, np.ndarray]:
+        indices = np.asarray(indices)
+        batch = self.source.read_batch(indices.reshape(-1))
+        return {k: v.reshape(*indices.shape, *v.shape[1:]) for k, v in batch.items()}
+
+    def __repr__(self) -> str:
+        return f"_BatchReader({self.source!r})"
 
 
 def make_source(
@@ -323,7 +368,9 @@ def make_dataset(
         data_dir, cameras, horizon, split, val_fraction=val_fraction, split_seed=split_seed,
         image_size=image_size, max_open_files=max_open_files,
     )
-    base = grain.MapDataset.source(source)
+    # The shuffled stream is over flat sample indices; a whole batch of indices is then read at once
+    # straight into the batch arrays (one copy of each image instead of a read plus a stack).
+    base = grain.MapDataset.range(len(source))
     if split == "val":
         if len(source) < batch_size:
             raise ValueError(
@@ -340,8 +387,9 @@ def make_dataset(
         ]
         if isinstance(seed, (int, np.integer)):
             ds = per_seed[0]
-        else:
-            ds = grain.experimental.ZipMapDataset(per_seed).map(_stack_seeds)
+        else:  # one element = the S per-seed index batches of the same step -> [S, B]
+            ds = grain.experimental.ZipMapDataset(per_seed).map(np.stack)
+    ds = ds.map(_BatchReader(source))
     if shard is not None:
         index, count = shard
         if not 0 <= index < count:
