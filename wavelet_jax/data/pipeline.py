@@ -28,8 +28,9 @@ position in that stream, so ``grain.checkpoint.CheckpointSave/CheckpointRestore`
 
 Seed-parallel training: pass ``seed=[s0, s1, ...]`` and every batch gains a leading seed axis
 [S, B, ...]; slice s is exactly the batch that a loader with ``seed=s_s`` yields at that step (one
-grain element zips the S per-seed batched datasets), so each seed's data order depends only on its
-own seed, and checkpointing stays one grain iterator state. (S separate iterators would each need
+grain element zips the S per-seed index batches of that step and reads all S*B samples at once),
+so each seed's data order depends only on its own seed, and checkpointing stays one grain iterator
+state. (S separate iterators would each need
 their own checkpoint entry and worker pool; the zip needs neither.)
 """
 
