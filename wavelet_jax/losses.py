@@ -1,0 +1,120 @@
+"""Training losses: masked L1 on the action chunk and the world-prior adaptation (WPA) loss.
+
+Paper, "Optimization Objective":
+  L_act = mean |A_hat - A|                 (over valid, i.e. not padded, chunk entries)
+  r_bg  = ||theta_bg - theta_bg0||_2 / (||theta_bg0||_2 + eps)
+  L_wpa = max(0, rho_l - r_bg)**2 + max(0, r_bg - rho_u)**2
+  L     = L_act + lambda_wpa * L_wpa,  rho_l = 0.05, rho_u = 0.20, eps = 1e-8, lambda_wpa = 0.01
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["masked_l1", "safe_norm", "relative_drift", "wpa_loss", "background_params", "policy_loss"]
+
+RHO_L = 0.05
+RHO_U = 0.20
+WPA_EPS = 1e-8
+LAMBDA_WPA = 0.01
+
+
+def masked_l1(pred: jax.Array, target: jax.Array, is_pad: jax.Array | None = None) -> jax.Array:
+    """Mean absolute error over the valid entries of an action chunk.
+
+    Args:
+      pred, target: ``[B, H, D]``.
+      is_pad: bool ``[B, H]``; True marks chunk steps past the episode end (excluded). None = all valid.
+
+    Returns:
+      scalar float32: ``sum(|pred - target| * valid) / (D * #valid steps)``; 0 if nothing is valid.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"masked_l1: pred shape {pred.shape} differs from target shape {target.shape}")
+    err = jnp.abs(pred.astype(jnp.float32) - target.astype(jnp.float32))
+    if is_pad is None:
+        return jnp.mean(err)
+    if is_pad.shape != pred.shape[:-1]:
+        raise ValueError(f"masked_l1: is_pad shape {is_pad.shape}; expected {pred.shape[:-1]} (pred is {pred.shape})")
+    valid = jnp.logical_not(is_pad).astype(jnp.float32)[..., None]
+    count = jnp.sum(valid) * pred.shape[-1]
+    return jnp.sum(err * valid) / jnp.maximum(count, 1.0)
+
+
+def safe_norm(sq: jax.Array) -> jax.Array:
+    """``sqrt(sq)`` with a finite (zero) gradient at ``sq == 0``.
+
+    A plain sqrt has an infinite derivative at 0, and the chain rule then gives NaN (inf * 0) for
+    the parameters; the double ``where`` keeps the untaken branch's gradient out.
+    """
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def _sum_sq(tree) -> jax.Array:
+    leaves = jax.tree.leaves(tree)
+    return sum((jnp.sum(jnp.square(x.astype(jnp.float32))) for x in leaves), jnp.zeros((), jnp.float32))
+
+
+def relative_drift(params, params_init, eps: float = WPA_EPS) -> jax.Array:
+    """``r = ||theta - theta0||_2 / (||theta0||_2 + eps)`` over all leaves flattened together."""
+    if jax.tree.structure(params) != jax.tree.structure(params_init):
+        raise ValueError("relative_drift: params and params_init have different tree structures")
+    params_init = jax.lax.stop_gradient(params_init)
+    diff = jax.tree.map(lambda a, b: a.astype(jnp.float32) - b.astype(jnp.float32), params, params_init)
+    return safe_norm(_sum_sq(diff)) / (jnp.sqrt(_sum_sq(params_init)) + eps)
+
+
+def wpa_loss(bg_params, bg_params_init, rho_l: float = RHO_L, rho_u: float = RHO_U, eps: float = WPA_EPS) -> jax.Array:
+    """World-prior adaptation loss: ``max(0, rho_l - r)**2 + max(0, r - rho_u)**2``.
+
+    Args:
+      bg_params: the background encoder's current parameters (any pytree).
+      bg_params_init: their values at initialisation (same structure; treated as constants).
+    """
+    r = relative_drift(bg_params, bg_params_init, eps)
+    return jnp.square(jnp.maximum(0.0, rho_l - r)) + jnp.square(jnp.maximum(0.0, r - rho_u))
+
+
+def background_params(params: Mapping[str, Any]):
+    """The WPA loss's parameters: ``params["world_memory"]["background_encoder"]``, or None (no WPM)."""
+    wm = params.get("world_memory") if isinstance(params, Mapping) else None
+    if wm is None:
+        return None
+    return wm.get("background_encoder")
+
+
+def policy_loss(
+    pred: jax.Array,
+    target: jax.Array,
+    is_pad: jax.Array | None,
+    params: Mapping[str, Any],
+    bg_params_init,
+    lambda_wpa: float = LAMBDA_WPA,
+    rho_l: float = RHO_L,
+    rho_u: float = RHO_U,
+    eps: float = WPA_EPS,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """``L = L_act + lambda_wpa * L_wpa`` -> (loss, metrics).
+
+    Only ``params["world_memory"]["background_encoder"]`` enters r_bg; ``bg_params_init`` is the
+    same subtree at initialisation (None when the model has no WPM; then L_wpa = 0).
+    """
+    l_act = masked_l1(pred, target, is_pad)
+    bg = background_params(params)
+    if bg is None or bg_params_init is None:
+        if (bg is None) != (bg_params_init is None):
+            raise ValueError(
+                "policy_loss: the model has " + ("no" if bg is None else "a")
+                + " background encoder but bg_params_init is " + ("given" if bg is None else "None")
+            )
+        zero = jnp.zeros((), jnp.float32)
+        return l_act, {"loss": l_act, "l1": l_act, "wpa": zero, "r_bg": zero}
+    r = relative_drift(bg, bg_params_init, eps)
+    l_wpa = jnp.square(jnp.maximum(0.0, rho_l - r)) + jnp.square(jnp.maximum(0.0, r - rho_u))
+    loss = l_act + lambda_wpa * l_wpa
+    return loss, {"loss": loss, "l1": l_act, "wpa": l_wpa, "r_bg": r}

@@ -1,0 +1,209 @@
+"""Post-norm Transformer blocks (ReLU feed-forward, dropout) and fixed sine positional encodings.
+
+The layers follow the PyTorch ``nn.TransformerEncoderLayer`` / ``nn.TransformerDecoderLayer``
+arrangement that the ACT family uses (post-norm, ReLU, dropout on attention weights, on each
+residual branch and inside the feed-forward). Stacks of identical layers are ``nn.scan``-ned (one
+compiled layer body, parameters stacked on a leading ``layers`` axis) and can be rematerialised.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+import numpy as np
+
+Dtype = Any
+
+__all__ = [
+    "sine_encoding_1d",
+    "sine_encoding_2d",
+    "EncoderLayer",
+    "DecoderLayer",
+    "TransformerEncoder",
+    "TransformerDecoder",
+    "CrossAttentionBlock",
+]
+
+
+def sine_encoding_1d(length: int, dim: int, temperature: float = 10000.0) -> np.ndarray:
+    """Fixed sinusoidal encoding, float32 ``[length, dim]`` (sin on even channels, cos on odd)."""
+    if dim % 2:
+        raise ValueError(f"sine_encoding_1d: dim must be even, got {dim}")
+    pos = np.arange(length, dtype=np.float64)[:, None]
+    freq = temperature ** (-np.arange(0, dim, 2, dtype=np.float64) / dim)[None, :]
+    out = np.zeros((length, dim), np.float64)
+    out[:, 0::2] = np.sin(pos * freq)
+    out[:, 1::2] = np.cos(pos * freq)
+    return out.astype(np.float32)
+
+
+def sine_encoding_2d(height: int, width: int, dim: int, temperature: float = 10000.0) -> np.ndarray:
+    """DETR-style 2-D sine encoding, float32 ``[height, width, dim]``.
+
+    Half the channels encode the row, half the column; positions are normalised to (0, 2*pi] so the
+    encoding does not depend on the grid size's absolute scale.
+    """
+    if dim % 4:
+        raise ValueError(f"sine_encoding_2d: dim must be divisible by 4, got {dim}")
+    half = dim // 2
+    freq = temperature ** (2 * (np.arange(half) // 2) / half)
+    ys = (np.arange(1, height + 1, dtype=np.float64) / height * 2 * np.pi)[:, None] / freq
+    xs = (np.arange(1, width + 1, dtype=np.float64) / width * 2 * np.pi)[:, None] / freq
+
+    def interleave(a):  # [n, half] -> sin on even channels, cos on odd ones
+        out = np.empty_like(a)
+        out[:, 0::2] = np.sin(a[:, 0::2])
+        out[:, 1::2] = np.cos(a[:, 1::2])
+        return out
+
+    ey, ex = interleave(ys), interleave(xs)
+    grid = np.concatenate(
+        [np.broadcast_to(ey[:, None, :], (height, width, half)), np.broadcast_to(ex[None, :, :], (height, width, half))],
+        axis=-1,
+    )
+    return grid.astype(np.float32)
+
+
+class FeedForward(nn.Module):
+    """Dense(ff) -> ReLU -> dropout -> Dense(d)."""
+
+    d_model: int
+    ff_dim: int
+    dropout: float
+    deterministic: bool
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        y = nn.Dense(self.ff_dim, dtype=self.dtype, name="linear1")(x)
+        y = nn.Dropout(self.dropout)(nn.relu(y), deterministic=self.deterministic)
+        return nn.Dense(self.d_model, dtype=self.dtype, name="linear2")(y)
+
+
+def _attention(name, num_heads, d_model, dropout, deterministic, dtype):
+    if d_model % num_heads:
+        raise ValueError(f"transformer width d = {d_model} is not divisible by num_heads = {num_heads}")
+    return nn.MultiHeadDotProductAttention(
+        num_heads=num_heads,
+        qkv_features=d_model,
+        out_features=d_model,
+        dropout_rate=dropout,
+        deterministic=deterministic,
+        dtype=dtype,
+        name=name,
+    )
+
+
+class EncoderLayer(nn.Module):
+    """Post-norm self-attention layer; ``__call__(x [B, N, d], _) -> (x, None)`` (scan-shaped)."""
+
+    d_model: int
+    num_heads: int
+    ff_dim: int
+    dropout: float
+    deterministic: bool
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, _=None):
+        drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=self.deterministic)  # noqa: E731
+        a = _attention("self_attn", self.num_heads, self.d_model, self.dropout, self.deterministic, self.dtype)(x, x)
+        x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(a))
+        f = FeedForward(self.d_model, self.ff_dim, self.dropout, self.deterministic, self.dtype, name="ff")(x)
+        x = nn.LayerNorm(dtype=self.dtype, name="norm2")(x + drop(f))
+        return x, None
+
+
+class DecoderLayer(nn.Module):
+    """Post-norm decoder layer: self-attention, cross-attention to ``memory``, feed-forward.
+
+    ``__call__(x [B, n, d], memory [B, N, d]) -> (x, None)`` (scan-shaped, memory broadcast).
+    """
+
+    d_model: int
+    num_heads: int
+    ff_dim: int
+    dropout: float
+    deterministic: bool
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, memory):
+        drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=self.deterministic)  # noqa: E731
+        att = lambda name: _attention(name, self.num_heads, self.d_model, self.dropout, self.deterministic, self.dtype)  # noqa: E731
+        x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(att("self_attn")(x, x)))
+        x = nn.LayerNorm(dtype=self.dtype, name="norm2")(x + drop(att("cross_attn")(x, memory)))
+        f = FeedForward(self.d_model, self.ff_dim, self.dropout, self.deterministic, self.dtype, name="ff")(x)
+        x = nn.LayerNorm(dtype=self.dtype, name="norm3")(x + drop(f))
+        return x, None
+
+
+def _stack(layer_cls, num_layers: int, remat: bool, memory_broadcast: bool):
+    cls = nn.remat(layer_cls) if remat else layer_cls
+    return nn.scan(
+        cls,
+        variable_axes={"params": 0},
+        split_rngs={"params": True, "dropout": True},
+        in_axes=nn.broadcast if memory_broadcast else 0,
+        length=num_layers,
+    )
+
+
+class TransformerEncoder(nn.Module):
+    """``num_layers`` scanned ``EncoderLayer``s: ``[B, N, d] -> [B, N, d]``.
+
+    Parameters sit under ``layers`` with a leading axis of size ``num_layers``.
+    """
+
+    num_layers: int
+    d_model: int
+    num_heads: int
+    ff_dim: int
+    dropout: float = 0.1
+    remat: bool = False
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool = True):
+        if self.num_layers < 1:
+            return x
+        stack = _stack(EncoderLayer, self.num_layers, self.remat, memory_broadcast=True)
+        x, _ = stack(self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype, name="layers")(x, None)
+        return x
+
+
+class TransformerDecoder(nn.Module):
+    """``num_layers`` scanned ``DecoderLayer``s: ``(x [B, n, d], memory [B, N, d]) -> [B, n, d]``."""
+
+    num_layers: int
+    d_model: int
+    num_heads: int
+    ff_dim: int
+    dropout: float = 0.1
+    remat: bool = False
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, memory, deterministic: bool = True):
+        if self.num_layers < 1:
+            raise ValueError(f"TransformerDecoder needs at least one layer, got num_layers = {self.num_layers}")
+        stack = _stack(DecoderLayer, self.num_layers, self.remat, memory_broadcast=True)
+        x, _ = stack(self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype, name="layers")(x, memory)
+        return x
+
+
+class CrossAttentionBlock(nn.Module):
+    """``LayerNorm(q + dropout(CrossAttn(q, memory)))``: queries ``[B, n, d]`` read ``memory [B, N, d]``."""
+
+    d_model: int
+    num_heads: int
+    dropout: float = 0.1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, q, memory, deterministic: bool = True):
+        a = _attention("cross_attn", self.num_heads, self.d_model, self.dropout, deterministic, self.dtype)(q, memory)
+        a = nn.Dropout(self.dropout)(a, deterministic=deterministic)
+        return nn.LayerNorm(dtype=self.dtype, name="norm")(q + a)
