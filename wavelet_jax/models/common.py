@@ -1,0 +1,168 @@
+"""Pieces shared by the CNN backbones: input normalisation, norm layers, initialisers, masks.
+
+Normalisation choice (``norm=``) for every backbone:
+
+* ``"group"`` (default): GroupNorm, for training from scratch. The group count is the largest divisor of
+  the channel count that is at most 32 (``group_count``), so narrow test presets (8 channels) still work.
+* ``"frozen_bn"``: BatchNorm that always uses its running statistics (``batch_stats`` collection,
+  eps 1e-5 as in torchvision), for ImageNet weights imported with ``wavelet_jax.models.weights``. The
+  statistics never change. The affine scale/bias live in ``params`` like any other parameter; to keep
+  them frozen as well, build the optimiser with ``with_frozen_norms`` (or use ``trainable_mask``).
+
+Both choices give the same ``params`` tree (a norm layer has ``scale`` and ``bias`` either way), so the
+parameter count does not depend on the norm.
+
+Parameters are always float32; ``dtype`` is the compute dtype (e.g. ``jnp.bfloat16`` on GPU). Norm
+statistics are reduced in float32 by Flax whatever the compute dtype.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import traverse_util
+
+NORM_KINDS = ("group", "frozen_bn")
+
+# ImageNet channel statistics used by every torchvision classification model.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# torchvision's BatchNorm2d default; used for GroupNorm too so that the two norms agree on eps.
+NORM_EPS = 1e-5
+
+# torchvision initialises every backbone convolution with kaiming_normal_(mode="fan_out", relu gain).
+conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def normalize_imagenet(images: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
+    """ImageNet input normalisation: ``(images / 255 - mean) / std`` per RGB channel.
+
+    Args:
+      images: uint8 or float array ``[..., 3]`` with values in [0, 255] (e.g. ``[B, H, W, 3]``).
+      dtype: floating dtype of the result (the arithmetic is done in float32 first).
+
+    Returns:
+      ``[..., 3]`` array of ``dtype``.
+    """
+    images = jnp.asarray(images)
+    if images.ndim < 1 or images.shape[-1] != 3:
+        raise ValueError(
+            f"normalize_imagenet expects RGB images with a last axis of 3, got shape {images.shape}"
+        )
+    if not (jnp.issubdtype(images.dtype, jnp.integer) or jnp.issubdtype(images.dtype, jnp.floating)):
+        raise ValueError(f"normalize_imagenet expects uint8 or float images, got dtype {images.dtype}")
+    x = images.astype(jnp.float32) / 255.0
+    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    return ((x - mean) / std).astype(dtype)
+
+
+def check_norm(norm: str, where: str) -> None:
+    """Raises a ValueError naming ``where`` if ``norm`` is not one of ``NORM_KINDS``."""
+    if norm not in NORM_KINDS:
+        raise ValueError(f"{where}: norm={norm!r} is not supported; expected one of {NORM_KINDS}")
+
+
+def group_count(channels: int, max_groups: int = 32) -> int:
+    """Largest divisor of ``channels`` that is <= ``max_groups`` (GroupNorm's group count)."""
+    if channels < 1:
+        raise ValueError(f"group_count: channels must be positive, got {channels}")
+    for groups in range(min(max_groups, channels), 0, -1):
+        if channels % groups == 0:
+            return groups
+    return 1  # unreachable: 1 divides everything
+
+
+def make_norm(norm: str, channels: int, dtype: Any, name: str) -> nn.Module:
+    """A norm layer over the last axis of an NHWC tensor with ``channels`` channels."""
+    if norm == "group":
+        return nn.GroupNorm(
+            num_groups=group_count(channels), epsilon=NORM_EPS, dtype=dtype, param_dtype=jnp.float32, name=name
+        )
+    if norm == "frozen_bn":
+        return nn.BatchNorm(
+            use_running_average=True,
+            momentum=0.9,
+            epsilon=NORM_EPS,
+            dtype=dtype,
+            param_dtype=jnp.float32,
+            name=name,
+        )
+    raise ValueError(f"norm layer {name!r}: norm={norm!r} is not supported; expected one of {NORM_KINDS}")
+
+
+def make_conv(
+    features: int,
+    kernel: int,
+    stride: int,
+    padding: int,
+    dtype: Any,
+    name: str,
+    groups: int = 1,
+    use_bias: bool = False,
+) -> nn.Module:
+    """A square convolution with PyTorch's symmetric explicit zero padding (never "SAME").
+
+    PyTorch pads ``padding`` pixels on every side; XLA's "SAME" would pad strided convolutions
+    asymmetrically and shift the output grid, so the pads are given explicitly.
+    """
+    return nn.Conv(
+        features=features,
+        kernel_size=(kernel, kernel),
+        strides=(stride, stride),
+        padding=((padding, padding), (padding, padding)),
+        feature_group_count=groups,
+        use_bias=use_bias,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        kernel_init=conv_init,
+        name=name,
+    )
+
+
+def check_image_input(x: jax.Array, where: str) -> None:
+    """Validates a backbone input: normalised float images ``[B, H, W, 3]``."""
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"{where}: expected normalised images [B, H, W, 3], got shape {tuple(x.shape)}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(
+            f"{where}: expected float images normalised with normalize_imagenet, got dtype {x.dtype}"
+        )
+
+
+def count_params(params: Mapping[str, Any]) -> int:
+    """Total number of scalar entries in a parameter pytree (arrays or ShapeDtypeStructs)."""
+    return int(sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(params)))
+
+
+def trainable_mask(variables: Mapping[str, Any]) -> dict:
+    """Bool pytree shaped like ``variables["params"]``: False for frozen-BatchNorm scale/bias.
+
+    A norm layer counts as frozen BatchNorm when its module path also appears in
+    ``variables["batch_stats"]`` (only ``norm="frozen_bn"`` layers have running statistics), so this
+    works on any model that nests the backbones anywhere. Everything else is True (trainable).
+
+    Use it with ``optax.multi_transform`` (see ``with_frozen_norms``), not with ``optax.masked``:
+    ``masked`` passes the raw gradient through for masked-out leaves, which would still move them.
+    """
+    params = variables["params"]
+    stats = variables.get("batch_stats", {})
+    frozen_modules = {path[:-1] for path in traverse_util.flatten_dict(dict(stats))}
+    flat = traverse_util.flatten_dict(dict(params))
+    return traverse_util.unflatten_dict({path: path[:-1] not in frozen_modules for path in flat})
+
+
+def with_frozen_norms(tx: optax.GradientTransformation, variables: Mapping[str, Any]) -> optax.GradientTransformation:
+    """Wraps ``tx`` so that frozen-BatchNorm scale/bias get zero updates (no weight decay either).
+
+    ``variables`` is the full variable dict (``params`` and ``batch_stats``); the returned
+    transformation is initialised and applied on ``variables["params"]`` as usual.
+    """
+    labels = jax.tree.map(lambda trainable: "trainable" if trainable else "frozen", trainable_mask(variables))
+    return optax.multi_transform({"trainable": tx, "frozen": optax.set_to_zero()}, labels)

@@ -1,0 +1,106 @@
+"""ResNet18 trunk (torchvision's structure without avgpool/fc), NHWC, Flax Linen.
+
+Layout, exactly torchvision's ``resnet18``: conv1 7x7/2 (pad 3, no bias) -> norm -> ReLU ->
+max-pool 3x3/2 (pad 1) -> layer1..layer4 of two BasicBlocks each (widths w, 2w, 4w, 8w; the first
+block of layers 2-4 has stride 2 and a 1x1/2 conv + norm downsample on the shortcut). Every
+spatial step is ``ceil(n / 2)``, so ``[B, H, W, 3] -> [B, ceil(H/32), ceil(W/32), 8w]``
+(480x640 -> 15x20x512 at the default width 64).
+
+Module names (``conv1``, ``norm1``, ``layer2_0/downsample_conv`` ...) mirror torchvision's
+(``conv1``, ``bn1``, ``layer2.0.downsample.0`` ...); ``weights.py`` maps one onto the other.
+
+Usage::
+
+    model = ResNet18(width=64, norm="frozen_bn", dtype=jnp.bfloat16)
+    variables = model.init(key, normalize_imagenet(images_uint8))   # {params, batch_stats}
+    features = model.apply(variables, normalize_imagenet(images_uint8))  # [B, h, w, 512]
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from wavelet_jax.models.common import (
+    check_image_input,
+    check_norm,
+    make_conv,
+    make_norm,
+    normalize_imagenet,
+)
+
+__all__ = ["BasicBlock", "ResNet18", "normalize_imagenet", "resnet18_output_shape"]
+
+# Blocks per stage of ResNet18.
+STAGE_BLOCKS = (2, 2, 2, 2)
+
+
+def resnet18_output_shape(height: int, width: int, channels: int = 64) -> tuple[int, int, int]:
+    """Feature-map shape ``(ceil(H/32), ceil(W/32), 8 * channels)`` of ``ResNet18(width=channels)``."""
+    return math.ceil(height / 32), math.ceil(width / 32), 8 * channels
+
+
+class BasicBlock(nn.Module):
+    """torchvision's BasicBlock: two 3x3 convs with norms, identity or 1x1 conv shortcut.
+
+    ``[B, H, W, C_in] -> [B, ceil(H/stride), ceil(W/stride), features]``.
+    """
+
+    features: int
+    stride: int = 1
+    norm: str = "group"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = make_conv(self.features, 3, self.stride, 1, self.dtype, "conv1")(x)
+        y = make_norm(self.norm, self.features, self.dtype, "norm1")(y)
+        y = nn.relu(y)
+        y = make_conv(self.features, 3, 1, 1, self.dtype, "conv2")(y)
+        y = make_norm(self.norm, self.features, self.dtype, "norm2")(y)
+        shortcut = x
+        if self.stride != 1 or x.shape[-1] != self.features:
+            shortcut = make_conv(self.features, 1, self.stride, 0, self.dtype, "downsample_conv")(x)
+            shortcut = make_norm(self.norm, self.features, self.dtype, "downsample_norm")(shortcut)
+        return nn.relu(y + shortcut)
+
+
+class ResNet18(nn.Module):
+    """ResNet18 trunk: normalised images ``[B, H, W, 3]`` -> ``[B, ceil(H/32), ceil(W/32), 8 * width]``.
+
+    Attributes:
+      width: channels of conv1/layer1 (64 in torchvision); layers 2-4 have 2x, 4x, 8x. Shrink it
+        (e.g. 8) for tiny test presets.
+      norm: ``"group"`` (GroupNorm, default) or ``"frozen_bn"`` (BatchNorm on running statistics,
+        for imported ImageNet weights); see ``wavelet_jax.models.common``.
+      dtype: compute dtype (parameters are float32 regardless). The output has this dtype.
+
+    The input must already be normalised float (``normalize_imagenet``); uint8 input is rejected
+    so a forgotten normalisation cannot pass silently.
+    """
+
+    width: int = 64
+    norm: str = "group"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        check_norm(self.norm, "ResNet18")
+        if not isinstance(self.width, int) or self.width < 1:
+            raise ValueError(f"ResNet18: width must be a positive int, got {self.width!r}")
+        check_image_input(x, "ResNet18")
+        x = make_conv(self.width, 7, 2, 3, self.dtype, "conv1")(x)
+        x = make_norm(self.norm, self.width, self.dtype, "norm1")(x)
+        x = nn.relu(x)
+        # PyTorch pads max-pooling with -inf; Flax's max_pool pads with its -inf init value too.
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        for stage, blocks in enumerate(STAGE_BLOCKS):
+            features = self.width * 2**stage
+            for block in range(blocks):
+                stride = 2 if stage > 0 and block == 0 else 1
+                x = BasicBlock(features, stride, self.norm, self.dtype, name=f"layer{stage + 1}_{block}")(x)
+        return x
