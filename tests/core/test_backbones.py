@@ -195,6 +195,17 @@ def test_tiny_presets_run(model, out_shape):
         np.testing.assert_array_equal(apply(variables, x), out)  # eval stays deterministic
 
 
+def test_bfloat16_compute_is_close_to_float32():
+    model32 = ResNet18(**TINY_RESNET)
+    x = jax.random.normal(jax.random.key(12), (2, 40, 64, 3))
+    variables = _random_variables(_abstract(model32), seed=13)
+    out32 = jax.jit(model32.apply)(variables, x)
+    out16 = jax.jit(ResNet18(dtype=jnp.bfloat16, **TINY_RESNET).apply)(variables, x)
+    assert out16.dtype == jnp.bfloat16
+    err = _rel_err(out16.astype(jnp.float32), out32)
+    assert 0 < err < 5e-2  # bfloat16 has 8 mantissa bits: different, but close
+
+
 def test_stochastic_depth_drops_whole_samples():
     """torchvision's "row" mode: a dropped sample's block output is exactly its input."""
     block = MBConv(in_channels=8, out_channels=8, expand_ratio=6, kernel=3, stride=1, stochastic_depth_prob=0.5)
@@ -364,8 +375,12 @@ def test_cli_convert_and_inspect(tmp_path, capsys, tiny_resnet_state):
     assert "fc.bias" not in weights.read_state_dict(dst)
     assert weights.main(["inspect", str(dst)]) == 0
     assert "layer4.1.bn2.running_var" in capsys.readouterr().out
-    with pytest.raises(ValueError, match="does not fit efficientnet_b0"):
-        weights.main(["convert", str(src), str(dst), "--arch", "efficientnet_b0"])
+    assert weights.main(["convert", str(src), str(tmp_path / "e.npz"), "--arch", "efficientnet_b0"]) == 1
+    err = capsys.readouterr().err
+    assert "does not fit efficientnet_b0" in err and "is this file for efficientnet_b0?" in err
+    assert not (tmp_path / "e.npz").exists()
+    assert weights.main(["inspect", str(tmp_path / "absent.npz")]) == 1
+    assert "absent.npz does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         weights.main(["--help"])
     assert re.search(r"Nothing\s+is\s+downloaded", capsys.readouterr().out)
@@ -420,7 +435,7 @@ def test_param_counts_equal_torchvision(torch_models, imported):
 
 
 @pytest.mark.parametrize("arch", ["resnet18", "efficientnet_b0"])
-@pytest.mark.parametrize("hw", [(64, 96), (75, 101)])
+@pytest.mark.parametrize("hw", [(64, 96), (75, 101)], ids=["64x96", "75x101"])
 def test_outputs_match_torchvision(arch, hw, torch_models, imported):
     import torch
 
@@ -442,3 +457,16 @@ def test_outputs_match_torchvision(arch, hw, torch_models, imported):
     err = _rel_err(ours, ref)
     print(f"{arch} {hw}: max rel err {err:.2e}")
     assert err < 1e-4, f"{arch} at {hw}: relative error {err:.2e} against torchvision"
+
+
+def test_pth_checkpoint_wrappers(tmp_path):
+    torch = pytest.importorskip("torch")
+    weight = torch.arange(6, dtype=torch.bfloat16).reshape(2, 3)
+    torch.save({"state_dict": {"module.conv1.weight": weight, "module.bn1.num_batches_tracked": torch.tensor(3)}, "epoch": 4}, tmp_path / "ckpt.pt")
+    state = weights.read_state_dict(tmp_path / "ckpt.pt")
+    assert sorted(state) == ["bn1.num_batches_tracked", "conv1.weight"]
+    assert state["conv1.weight"].dtype == np.float32
+    np.testing.assert_array_equal(state["conv1.weight"], np.arange(6, dtype=np.float32).reshape(2, 3))
+    torch.save([weight], tmp_path / "list.pth")
+    with pytest.raises(ValueError, match=r"list\.pth does not hold a state_dict"):
+        weights.read_state_dict(tmp_path / "list.pth")

@@ -237,6 +237,11 @@ def _describe(arch: str, arch_kwargs: Mapping[str, Any]) -> str:
     return f"{arch}({options})" if options else arch
 
 
+def _natural(key: str) -> tuple:
+    """'features.10.0.weight' sorts after 'features.9.0.weight'."""
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in key.split("."))
+
+
 def _fail(problems: list[str], source: str, model: str) -> None:
     listed = "\n  ".join(problems[:_MAX_LISTED])
     more = f"\n  ... and {len(problems) - _MAX_LISTED} more" if len(problems) > _MAX_LISTED else ""
@@ -263,7 +268,10 @@ def state_dict_to_variables(state: Mapping[str, np.ndarray], arch: str, source: 
     problems: list[str] = []
     out: dict[FlaxPath, np.ndarray] = {}
     used: set[str] = set()
-    for path, leaf in flat.items():
+    # Problems are listed in torchvision's module order (params first), easier to read than Flax's.
+    order = sorted(flat, key=lambda path: (path[0] != "params", _natural(namer(path))))
+    for path in order:
+        leaf = flat[path]
         key = namer(path)
         expected = _torch_shape(leaf.shape)
         if key not in state:
@@ -284,7 +292,8 @@ def state_dict_to_variables(state: Mapping[str, np.ndarray], arch: str, source: 
             continue
         problems.append(f"unexpected key {key!r} with shape {tuple(np.shape(state[key]))}")
     if problems:
-        _fail(problems, source, model)
+        hint = f" (none of the {len(flat)} expected keys is present: is this file for {arch}?)" if not used else ""
+        _fail(problems, source, model + hint)
     return traverse_util.unflatten_dict(out)
 
 
@@ -416,7 +425,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     inspect = commands.add_parser("inspect", help="list the tensors of a weight file", description="Prints name, shape and dtype of every tensor, and the total entry count.")
     inspect.add_argument("file", help="weights file (.pth, .pt, .safetensors, .npz)")
     args = parser.parse_args(argv)
+    try:
+        return _run(args)
+    except (OSError, ImportError, ValueError) as err:  # bad files: one clear line, no traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 1
 
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "convert":
         count = convert_file(args.src, args.dst, args.arch, **_arch_kwargs(args))
         print(f"wrote {count} tensors ({args.arch}) to {args.dst}")
