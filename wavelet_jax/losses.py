@@ -5,6 +5,8 @@ Paper, "Optimization Objective":
   r_bg  = ||theta_bg - theta_bg0||_2 / (||theta_bg0||_2 + eps)
   L_wpa = max(0, rho_l - r_bg)**2 + max(0, r_bg - rho_u)**2
   L     = L_act + lambda_wpa * L_wpa,  rho_l = 0.05, rho_u = 0.20, eps = 1e-8, lambda_wpa = 0.01
+
+ACT baseline: L = L_act + beta * KL(N(mu, diag(exp(logvar))) || N(0, I)), beta = 10.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-__all__ = ["masked_l1", "safe_norm", "relative_drift", "wpa_loss", "background_params", "policy_loss"]
+__all__ = ["masked_l1", "safe_norm", "relative_drift", "wpa_loss", "background_params", "policy_loss", "kl_standard_normal"]
 
 RHO_L = 0.05
 RHO_U = 0.20
@@ -118,3 +120,19 @@ def policy_loss(
     l_wpa = jnp.square(jnp.maximum(0.0, rho_l - r)) + jnp.square(jnp.maximum(0.0, r - rho_u))
     loss = l_act + lambda_wpa * l_wpa
     return loss, {"loss": loss, "l1": l_act, "wpa": l_wpa, "r_bg": r}
+
+
+def kl_standard_normal(mu: jax.Array, logvar: jax.Array) -> jax.Array:
+    """KL(N(mu, diag(exp(logvar))) || N(0, I)), summed over the latent axis, averaged over the batch.
+
+    Args:
+      mu, logvar: ``[B, Z]`` posterior mean and log-variance (ACT's CVAE, Z = 32).
+
+    Returns:
+      scalar float32 ``mean_b sum_z -0.5 * (1 + logvar - mu**2 - exp(logvar))`` (ACT's reduction).
+    """
+    if mu.shape != logvar.shape or mu.ndim != 2:
+        raise ValueError(f"kl_standard_normal: mu {mu.shape} and logvar {logvar.shape} must both be [B, Z]")
+    mu, logvar = mu.astype(jnp.float32), logvar.astype(jnp.float32)
+    per_dim = -0.5 * (1.0 + logvar - jnp.square(mu) - jnp.exp(logvar))
+    return jnp.mean(jnp.sum(per_dim, axis=-1))

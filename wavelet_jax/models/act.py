@@ -1,0 +1,392 @@
+"""ACT (Action Chunking with Transformers), the paper's baseline, in Flax Linen.
+
+The DETR-style conditional VAE of ACT (Zhao et al., 2023), rebuilt from its published description
+and hyperparameters (see ``docs`` and the architecture reference):
+
+  CVAE encoder (training only)
+    [CLS; W_q qpos; W_a a_1..a_H] + fixed 1-D sine table  -> 4 post-norm layers
+    (padded chunk steps masked out of the keys) -> CLS -> Dense -> (mu, logvar)  [B, 32] each
+    z = mu + exp(logvar / 2) * eps in training; z = 0 (the prior mean) at test time
+  Observation encoder
+    images uint8 [B, C, H, W, 3] -> ImageNet normalisation -> ResNet18 trunk (ACT shares one trunk
+    across cameras) -> [B, h, w, 512] -> 1x1 conv -> d -> cameras side by side along the width
+    -> [B, h * C * w, d] with a 2-D sine encoding per camera;
+    two more tokens in front: W_z z (latent) and W_s qpos (proprioception), learned positions
+    -> 4 post-norm encoder layers (positions added to queries and keys in every layer, DETR-style)
+  Decoder
+    H learned query embeddings (zero targets, queries as positions) -> post-norm decoder layer(s)
+    -> LayerNorm -> Dense -> actions [B, H, D]
+
+ACT nominally builds 7 decoder layers but reads only the first layer's (normalised) output, so the
+other six never influence the actions. We build ``dec_layers = 1`` by default; ``dec_layers = 7``
+reproduces the nominal stack (and ACT's parameter count) with the same first-layer read-out.
+
+Entry points (the same contract as ``WaveletPolicy``): ``encode_world`` returns an empty memory
+``[B, 0, d]`` (ACT has no world prior), ``act(images, qpos, memory)`` decodes with the prior mean
+z = 0 and is deterministic; ``__call__(images, qpos, actions, is_pad, train)`` is the training
+forward and returns ``(actions_hat, mu, logvar)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
+from wavelet_jax.models.transformer import sine_encoding_1d, sine_encoding_2d
+
+__all__ = ["ACTConfig", "ACT", "ACT_PAPER_PARAMS"]
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+_NORMS = ("group", "frozen_bn")
+BACKBONE_STRIDE = 32
+# The ACT parameter count the Wavelet Policy paper reports (its Table of params and latency).
+ACT_PAPER_PARAMS = 83.92e6
+
+# DETR initialises every transformer matrix with Xavier-uniform; embeddings as torch.nn.Embedding.
+_xavier = nn.initializers.xavier_uniform()
+_embed_init = nn.initializers.normal(stddev=1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ACTConfig:
+    """Every size of the ACT baseline. Frozen and hashable (it is a Linen attribute).
+
+    Defaults are ACT's (architecture reference, "ACT baseline facts") with the paper's chunk
+    H = 40; ``horizon = 100`` is ACT's own chunk.
+    """
+
+    # Observation / action sizes.
+    image_size: tuple[int, int] = (480, 640)  # (H, W) of every camera image
+    num_cameras: int = 1
+    qpos_dim: int = 14
+    action_dim: int = 14  # D
+    horizon: int = 40  # chunk length (the paper's comparison); ACT: 100
+    # Visual trunk.
+    backbone_width: int = 64  # ResNet18 stem width (8 * width channels out)
+    shared_backbone: bool = True  # ACT runs one trunk over every camera; False: one per camera
+    norm: str = "group"  # "group" (from scratch) | "frozen_bn" (ACT, with imported ImageNet weights)
+    # Transformer.
+    d_model: int = 512
+    num_heads: int = 8
+    ff_dim: int = 3200
+    enc_layers: int = 4
+    dec_layers: int = 1  # ACT nominally 7, only the first one's output is used (see module doc)
+    cvae_layers: int = 4  # CVAE (action-sequence) encoder depth
+    latent_dim: int = 32
+    dropout: float = 0.1
+    # Compute.
+    dtype: str = "float32"  # compute dtype; parameters are always float32
+    remat: bool = False  # rematerialise transformer layers (saves activation memory)
+
+    def __post_init__(self):
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"ACTConfig.image_size must be (height, width) > 0, got {self.image_size}")
+        for name in ("num_cameras", "qpos_dim", "action_dim", "horizon", "backbone_width", "d_model",
+                     "num_heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ACTConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.norm not in _NORMS:
+            raise ValueError(f"ACTConfig.norm {self.norm!r} is not one of {_NORMS}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"ACTConfig.dtype {self.dtype!r} is not one of {tuple(_DTYPES)}")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"ACTConfig.d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+        if self.d_model % 4:
+            raise ValueError(f"ACTConfig.d_model {self.d_model} must be divisible by 4 (2-D sine encoding)")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"ACTConfig.dropout {self.dropout} must be in [0, 1)")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ACTConfig":
+        """Build from a mapping (e.g. an ml_collections ``ConfigDict``); unknown keys raise."""
+        d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"ACTConfig.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["image_size"] = list(self.image_size)
+        return d
+
+    @property
+    def compute_dtype(self):
+        return _DTYPES[self.dtype]
+
+    @property
+    def feature_grid(self) -> tuple[int, int]:
+        """(h, w) of the trunk map: ceil(H / 32), ceil(W / 32) (15 x 20 at 480 x 640)."""
+        return tuple(math.ceil(s / BACKBONE_STRIDE) for s in self.image_size)
+
+
+# --------------------------------------------------------------------------------------------------
+# DETR-style post-norm layers: positions are added to queries and keys of every attention, never to
+# the values (unlike ``transformer.py``, where the encoding is added once to the input).
+# --------------------------------------------------------------------------------------------------
+
+
+def _mha(name: str, cfg: ACTConfig, deterministic: bool) -> nn.MultiHeadDotProductAttention:
+    return nn.MultiHeadDotProductAttention(
+        num_heads=cfg.num_heads,
+        qkv_features=cfg.d_model,
+        out_features=cfg.d_model,
+        dropout_rate=cfg.dropout,
+        deterministic=deterministic,
+        dtype=cfg.compute_dtype,
+        kernel_init=_xavier,
+        name=name,
+    )
+
+
+class _FeedForward(nn.Module):
+    cfg: ACTConfig
+    deterministic: bool
+
+    @nn.compact
+    def __call__(self, x):
+        dt = self.cfg.compute_dtype
+        y = nn.relu(nn.Dense(self.cfg.ff_dim, dtype=dt, kernel_init=_xavier, name="linear1")(x))
+        y = nn.Dropout(self.cfg.dropout)(y, deterministic=self.deterministic)
+        return nn.Dense(self.cfg.d_model, dtype=dt, kernel_init=_xavier, name="linear2")(y)
+
+
+class DetrEncoderLayer(nn.Module):
+    """``(x [B, N, d], pos [B|1, N, d], mask [B, 1, 1, N] | None) -> [B, N, d]``."""
+
+    cfg: ACTConfig
+    deterministic: bool
+
+    @nn.compact
+    def __call__(self, x, pos, mask=None):
+        cfg, det = self.cfg, self.deterministic
+        drop = lambda y: nn.Dropout(cfg.dropout)(y, deterministic=det)  # noqa: E731
+        qk = x + pos
+        a = _mha("self_attn", cfg, det)(qk, qk, x, mask=mask)
+        x = nn.LayerNorm(dtype=cfg.compute_dtype, name="norm1")(x + drop(a))
+        f = _FeedForward(cfg, det, name="ff")(x)
+        return nn.LayerNorm(dtype=cfg.compute_dtype, name="norm2")(x + drop(f))
+
+
+class DetrDecoderLayer(nn.Module):
+    """``(tgt [B, n, d], query_pos [1, n, d], memory [B, N, d], pos [1, N, d]) -> [B, n, d]``."""
+
+    cfg: ACTConfig
+    deterministic: bool
+
+    @nn.compact
+    def __call__(self, tgt, query_pos, memory, pos):
+        cfg, det = self.cfg, self.deterministic
+        drop = lambda y: nn.Dropout(cfg.dropout)(y, deterministic=det)  # noqa: E731
+        q = tgt + query_pos
+        tgt = nn.LayerNorm(dtype=cfg.compute_dtype, name="norm1")(tgt + drop(_mha("self_attn", cfg, det)(q, q, tgt)))
+        a = _mha("cross_attn", cfg, det)(tgt + query_pos, memory + pos, memory)
+        tgt = nn.LayerNorm(dtype=cfg.compute_dtype, name="norm2")(tgt + drop(a))
+        f = _FeedForward(cfg, det, name="ff")(tgt)
+        return nn.LayerNorm(dtype=cfg.compute_dtype, name="norm3")(tgt + drop(f))
+
+
+def _layer(cls, cfg: ACTConfig):
+    return nn.remat(cls) if cfg.remat else cls
+
+
+class DetrEncoder(nn.Module):
+    """``num_layers`` ``DetrEncoderLayer``s (no final norm, as DETR's post-norm encoder)."""
+
+    cfg: ACTConfig
+    num_layers: int
+
+    @nn.compact
+    def __call__(self, x, pos, mask=None, deterministic: bool = True):
+        layer = _layer(DetrEncoderLayer, self.cfg)
+        for i in range(self.num_layers):
+            x = layer(self.cfg, deterministic, name=f"layer_{i}")(x, pos, mask)
+        return x
+
+
+class DetrDecoder(nn.Module):
+    """``num_layers`` ``DetrDecoderLayer``s; returns ``norm(output of layer 0)`` as ACT does.
+
+    Layers 1.. are built (for ACT's nominal 7-layer parameter count) and evaluated, but their
+    output is discarded, so under ``jit`` XLA removes their computation.
+    """
+
+    cfg: ACTConfig
+    num_layers: int
+
+    @nn.compact
+    def __call__(self, tgt, query_pos, memory, pos, deterministic: bool = True):
+        layer = _layer(DetrDecoderLayer, self.cfg)
+        norm = nn.LayerNorm(dtype=self.cfg.compute_dtype, name="norm")
+        first = None
+        for i in range(self.num_layers):
+            tgt = layer(self.cfg, deterministic, name=f"layer_{i}")(tgt, query_pos, memory, pos)
+            if i == 0:
+                first = norm(tgt)
+        return first
+
+
+# --------------------------------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------------------------------
+
+
+def _check_images(x, cfg: ACTConfig, what: str) -> None:
+    shape = tuple(x.shape)
+    h, w = cfg.image_size
+    if len(shape) != 5:
+        raise ValueError(f"{what} must have shape [B, C, H, W, 3] = [B, {cfg.num_cameras}, {h}, {w}, 3], got {shape}")
+    if shape[1] != cfg.num_cameras:
+        raise ValueError(f"{what} has {shape[1]} cameras (shape {shape}); the ACT config expects num_cameras = {cfg.num_cameras}")
+    if shape[2:4] != (h, w):
+        raise ValueError(f"{what} image size {shape[2]}x{shape[3]} (shape {shape}) does not match the ACT config's image_size {h}x{w}")
+    if shape[4] != 3:
+        raise ValueError(f"{what} must have 3 colour channels last, got shape {shape}")
+
+
+def _check_qpos(qpos, cfg: ACTConfig, batch: int) -> None:
+    if tuple(qpos.shape) != (batch, cfg.qpos_dim):
+        raise ValueError(f"qpos has shape {tuple(qpos.shape)}; expected [B, qpos_dim] = [{batch}, {cfg.qpos_dim}]")
+
+
+class ACT(nn.Module):
+    """ACT baseline. ``init(rngs, images, qpos, actions, is_pad)``; see the module docstring.
+
+    Inputs: images uint8 (or float 0..255) ``[B, C, H, W, 3]``; qpos normalised ``[B, qpos_dim]``;
+    actions normalised ``[B, H, D]``; is_pad bool ``[B, H]`` (True = past the episode end).
+    Randomness when ``train=True``: ``rngs={"dropout": key, "latent": key}``.
+    """
+
+    cfg: ACTConfig
+
+    def setup(self):
+        cfg = self.cfg
+        dt = cfg.compute_dtype
+        if cfg.shared_backbone:
+            self.backbone = ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt)
+        else:
+            self.backbones = [ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt) for _ in range(cfg.num_cameras)]
+        self.input_proj = nn.Conv(cfg.d_model, (1, 1), dtype=dt, name="input_proj")  # 1x1 projection
+        self.qpos_proj = nn.Dense(cfg.d_model, dtype=dt)  # proprioception token
+        self.latent_out_proj = nn.Dense(cfg.d_model, dtype=dt)  # latent token
+        self.extra_pos = self.param("extra_pos", _embed_init, (2, cfg.d_model))  # [latent, qpos] positions
+        self.query_embed = self.param("query_embed", _embed_init, (cfg.horizon, cfg.d_model))
+        self.encoder = DetrEncoder(cfg, cfg.enc_layers)
+        self.decoder = DetrDecoder(cfg, cfg.dec_layers)
+        self.action_head = nn.Dense(cfg.action_dim, dtype=dt)
+        # CVAE encoder over [CLS, qpos, action sequence].
+        self.cls_embed = self.param("cls_embed", _embed_init, (1, cfg.d_model))
+        self.cvae_qpos_proj = nn.Dense(cfg.d_model, dtype=dt)
+        self.cvae_action_proj = nn.Dense(cfg.d_model, dtype=dt)
+        self.cvae_encoder = DetrEncoder(cfg, cfg.cvae_layers)
+        self.latent_proj = nn.Dense(2 * cfg.latent_dim, dtype=dt)
+
+    # ----------------------------------------------------------------------------------------
+
+    def posterior(self, qpos: jax.Array, actions: jax.Array, is_pad: jax.Array | None, train: bool = False):
+        """CVAE encoder: qpos ``[B, D_q]``, actions ``[B, H, D]``, is_pad ``[B, H]`` ->
+        ``(mu, logvar)``, float32 ``[B, latent_dim]`` each."""
+        cfg = self.cfg
+        dt = cfg.compute_dtype
+        b = qpos.shape[0]
+        if tuple(actions.shape) != (b, cfg.horizon, cfg.action_dim):
+            raise ValueError(
+                f"actions have shape {tuple(actions.shape)}; expected [B, H, D] = [{b}, {cfg.horizon}, {cfg.action_dim}]"
+            )
+        cls = jnp.broadcast_to(self.cls_embed.astype(dt)[None], (b, 1, cfg.d_model))
+        q = self.cvae_qpos_proj(qpos.astype(dt))[:, None]
+        a = self.cvae_action_proj(actions.astype(dt))
+        x = jnp.concatenate([cls, q, a], axis=1)  # [B, 2 + H, d]
+        pos = jnp.asarray(sine_encoding_1d(2 + cfg.horizon, cfg.d_model), dt)[None]
+        mask = None
+        if is_pad is not None:
+            if tuple(is_pad.shape) != (b, cfg.horizon):
+                raise ValueError(f"is_pad has shape {tuple(is_pad.shape)}; expected [B, H] = [{b}, {cfg.horizon}]")
+            valid = jnp.concatenate([jnp.ones((b, 2), bool), jnp.logical_not(is_pad)], axis=1)
+            mask = valid[:, None, None, :]  # keys only: padded steps are never attended to
+        h = self.cvae_encoder(x, pos, mask, deterministic=not train)
+        stats = self.latent_proj(h[:, 0]).astype(jnp.float32)
+        return stats[:, : cfg.latent_dim], stats[:, cfg.latent_dim :]
+
+    def _trunk(self, images: jax.Array) -> jax.Array:
+        """``[B, C, H, W, 3]`` -> projected trunk maps ``[B, C, h, w, d]``."""
+        cfg = self.cfg
+        b, c = images.shape[:2]
+        x = normalize_imagenet(images, dtype=cfg.compute_dtype)
+        if cfg.shared_backbone:
+            feats = self.backbone(x.reshape((b * c,) + x.shape[2:]))
+            feats = feats.reshape((b, c) + feats.shape[1:])
+        else:
+            feats = jnp.stack([self.backbones[i](x[:, i]) for i in range(c)], axis=1)
+        if feats.shape[2:4] != cfg.feature_grid:
+            raise ValueError(f"trunk map grid {feats.shape[2:4]} differs from the expected {cfg.feature_grid}")
+        return self.input_proj(feats)
+
+    def decode(self, images: jax.Array, qpos: jax.Array, z: jax.Array, train: bool = False) -> jax.Array:
+        """Observation + latent ``z [B, latent_dim]`` -> actions ``[B, H, D]`` float32."""
+        cfg = self.cfg
+        dt = cfg.compute_dtype
+        b, c = images.shape[:2]
+        feats = self._trunk(images)  # [B, C, h, w, d]
+        h, w = cfg.feature_grid
+        # Cameras side by side along the width (ACT concatenates the maps on the width axis).
+        src = feats.transpose(0, 2, 1, 3, 4).reshape(b, h * c * w, cfg.d_model)
+        grid_pos = jnp.asarray(sine_encoding_2d(h, w, cfg.d_model), dt)  # [h, w, d], same per camera
+        grid_pos = jnp.broadcast_to(grid_pos[:, None], (h, c, w, cfg.d_model)).reshape(h * c * w, cfg.d_model)
+        latent = self.latent_out_proj(z.astype(dt))[:, None]
+        prop = self.qpos_proj(qpos.astype(dt))[:, None]
+        src = jnp.concatenate([latent, prop, src], axis=1)  # [B, 2 + C h w, d]
+        pos = jnp.concatenate([self.extra_pos.astype(dt), grid_pos], axis=0)[None]
+        memory = self.encoder(src, pos, None, deterministic=not train)
+        tgt = jnp.zeros((b, cfg.horizon, cfg.d_model), dt)
+        hs = self.decoder(tgt, self.query_embed.astype(dt)[None], memory, pos, deterministic=not train)
+        return self.action_head(hs).astype(jnp.float32)
+
+    def __call__(self, images, qpos, actions, is_pad=None, train: bool = False):
+        """Training forward -> ``(actions_hat [B, H, D], mu [B, Z], logvar [B, Z])``.
+
+        ``train=True`` samples z from the posterior (reparameterisation, rng stream "latent");
+        ``train=False`` decodes with the prior mean z = 0, the test-time path, so validation
+        judges the policy that is deployed (mu and logvar are still returned for the KL).
+        """
+        cfg = self.cfg
+        _check_images(images, cfg, "images")
+        b = images.shape[0]
+        _check_qpos(qpos, cfg, b)
+        mu, logvar = self.posterior(qpos, actions, is_pad, train=train)
+        if train:
+            eps = jax.random.normal(self.make_rng("latent"), mu.shape, jnp.float32)
+            z = mu + jnp.exp(0.5 * logvar) * eps
+        else:
+            z = jnp.zeros_like(mu)
+        return self.decode(images, qpos, z, train=train), mu, logvar
+
+    # ----------------------------------------------------------------------------------------
+    # Rollout entry points (the WaveletPolicy contract)
+    # ----------------------------------------------------------------------------------------
+
+    def encode_world(self, backgrounds: jax.Array) -> jax.Array:
+        """ACT has no world prior: ``[B, C, H, W, 3]`` -> empty memory ``[B, 0, d]`` float32."""
+        return jnp.zeros((backgrounds.shape[0], 0, self.cfg.d_model), jnp.float32)
+
+    def act(self, images: jax.Array, qpos: jax.Array, memory: jax.Array | None = None) -> jax.Array:
+        """One control step with the prior mean z = 0 (deterministic): -> actions ``[B, H, D]``."""
+        cfg = self.cfg
+        _check_images(images, cfg, "images")
+        b = images.shape[0]
+        _check_qpos(qpos, cfg, b)
+        if memory is not None and (memory.ndim != 3 or memory.shape[0] != b or memory.shape[1] != 0):
+            raise ValueError(
+                f"act: ACT takes an empty memory [B, 0, d] (from encode_world) or None, got shape {tuple(memory.shape)}"
+            )
+        z = jnp.zeros((b, cfg.latent_dim), jnp.float32)
+        return self.decode(images, qpos, z, train=False)
