@@ -6,7 +6,61 @@
 
 # Episode lengths are the env's; the data directory is derived from the task, image size and
 # cameras unless set, so variants never overwrite each other's demonstrations.
-VARIANTS = ("smoke", "cpu", "finetune")
+VARIANTS = ("act", "smoke", "cpu", "no_wavelet", "no_se2md", "no_wpm", "finetune")
+# Variants apply in phases, whatever their order in the argument: the policy (act), then the size
+# (smoke, cpu; they pick the preset of the chosen policy), then the ablations, then key=value pairs
+# in the order given. So "smoke,act", "act,smoke" and "no_wpm,smoke" all mean what they say.
+_PHASES = {"act": 0, "smoke": 1, "cpu": 1, "no_wavelet": 2, "no_se2md": 2, "no_wpm": 2, "finetune": 3}
+
+
+def act_model_config() -> ml_collections.ConfigDict:
+    """The ACT baseline (architecture reference, "ACT baseline facts"); keys = ``ACTConfig`` fields.
+
+    One camera, H = 40, shared ResNet18: 51.59 M parameters. ACT's nominal 7-layer decoder with
+    H = 100 (``dec_layers=7``, ``horizon=100``) has ACT's 83.92 M (less its unused is_pad head).
+    """
+    c = ml_collections.ConfigDict()
+    c.image_size = (480, 640)
+    c.num_cameras = 1
+    c.qpos_dim = 14
+    c.action_dim = 14
+    c.horizon = 40  # the paper's comparison; ACT's own chunk is 100
+    c.backbone_width = 64  # ResNet18
+    c.shared_backbone = True  # ACT runs one trunk over every camera
+    c.norm = "group"  # as our Wavelet Policy from scratch; frozen_bn + pretrained.resnet18 = ACT's
+    c.d_model = 512
+    c.num_heads = 8
+    c.ff_dim = 3200
+    c.enc_layers = 4
+    c.dec_layers = 1  # ACT builds 7 but uses only the first layer's output
+    c.cvae_layers = 4
+    c.latent_dim = 32
+    c.dropout = 0.1
+    c.dtype = "float32"
+    c.remat = False
+    return c
+
+
+def tiny_act_model_config() -> ml_collections.ConfigDict:
+    """Tiny ACT for tests and smoke runs: 64x64, d = 32, one layer everywhere, 8-D latent."""
+    c = act_model_config()
+    c.image_size = (64, 64)
+    c.horizon = 16
+    c.backbone_width = 8
+    c.d_model = 32
+    c.num_heads = 4
+    c.ff_dim = 64
+    c.enc_layers = 1
+    c.dec_layers = 1
+    c.cvae_layers = 1
+    c.latent_dim = 8
+    return c
+
+
+def _top_level_removed(m: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    for k in ("image_size", "num_cameras", "horizon"):  # set once, at the top level of a run config
+        del m[k]
+    return m
 
 
 def run_config(task: str) -> ml_collections.ConfigDict:
@@ -64,10 +118,8 @@ def run_config(task: str) -> ml_collections.ConfigDict:
 
 def _apply_smoke(c: ml_collections.ConfigDict) -> None:
     """Tiny model, 64x64, a few hundred steps: minutes on a CPU, demonstrations included."""
-    tiny = tiny_model_config()
-    for k in ("image_size", "num_cameras", "horizon"):
-        del tiny[k]
-    c.model = tiny
+    tiny = tiny_act_model_config() if c.policy == "act" else tiny_model_config()
+    c.model = _top_level_removed(tiny)
     c.image_size = (64, 64)
     c.horizon = 16
     c.batch_size = 8
@@ -88,6 +140,20 @@ def _apply_smoke(c: ml_collections.ConfigDict) -> None:
 def _apply_cpu(c: ml_collections.ConfigDict) -> None:
     """Sized for a 2-core CPU (about an hour) while still learning the task: 96x128, narrow CNNs."""
     c.image_size = (96, 128)
+    if c.policy == "act":
+        # d = 512 with ff 3200 costs seconds per step here; a quarter-width ACT trains in about an hour.
+        c.model.backbone_width = 16
+        c.model.d_model = 256
+        c.model.ff_dim = 1024
+        c.batch_size = 16
+        c.num_steps = 6_000
+        c.optim.lr = 1e-4
+        c.data.episodes = 50
+        c.data.record_batch = 25
+        c.log_every = 50
+        c.val_every = 500
+        c.checkpoint_every = 500
+        return
     c.model.backbone_width = 16
     c.model.bg_width_mult = 0.5
     c.model.bg_depth_mult = 0.5
@@ -127,22 +193,57 @@ def _set_path(c: ml_collections.ConfigDict, dotted: str, raw: str) -> None:
 
 
 def get_config(task: str, arg: str | None = None) -> ml_collections.ConfigDict:
-    """``arg``: comma-separated variants (smoke, cpu, finetune) and key=value pairs, e.g.
-    "smoke,num_seeds=2,model.dec_layers=2" (tuples as "image_size=(240,320)")."""
+    """``arg``: comma-separated variants and key=value pairs, e.g.
+    "smoke,num_seeds=2,model.dec_layers=2" (tuples as "image_size=(240,320)").
+
+    Variants: ``act`` (the ACT baseline), ``smoke`` / ``cpu`` (sizes), ``no_wavelet``,
+    ``no_se2md``, ``no_wpm`` (the paper's ablations), ``finetune``; the wavelet-basis study is
+    ``model.wavelet=sym5`` etc. They apply in phases (see ``_PHASES``), key=value pairs last.
+    """
     c = run_config(task)
-    for item in _split_arg(arg):
+    items = _split_arg(arg)
+    for item in items:
+        if "=" not in item and item not in _PHASES:
+            raise ValueError(f"unknown config variant {item!r}; known: {VARIANTS} or key=value")
+    ordered = sorted(items, key=lambda i: _PHASES.get(i, len(VARIANTS)))  # stable: k=v keep their order
+    for item in ordered:
         if "=" in item:
             k, v = item.split("=", 1)
             _set_path(c, k.strip(), v.strip())
+        elif item == "act":
+            _apply_act(c)
         elif item == "smoke":
             _apply_smoke(c)
         elif item == "cpu":
             _apply_cpu(c)
+        elif item in _ABLATIONS:
+            _apply_ablation(c, item)
         elif item == "finetune":
             _apply_finetune(c)
-        else:
-            raise ValueError(f"unknown config variant {item!r}; known: {VARIANTS} or key=value")
     return c
+
+
+def _apply_act(c: ml_collections.ConfigDict) -> None:
+    """The ACT baseline trained and evaluated by the same commands: L1 + 10 KL, AdamW lr 1e-5
+    (backbone too), weight decay 1e-4, batch 8, temporal ensembling with k = 0.01."""
+    c.policy = "act"
+    c.model = _top_level_removed(act_model_config())
+    c.batch_size = 8
+    c.optim.lr = 1e-5
+    c.optim.weight_decay = 1e-4
+    c.loss.kl_weight = 10.0
+    c.eval.execution = "ensemble"
+    c.eval.ensemble_k = 0.01
+
+
+# The paper's ablations of the Wavelet Policy: the PolicyConfig switch each one turns off.
+_ABLATIONS = {"no_wavelet": "use_wavelet", "no_se2md": "use_se2md", "no_wpm": "use_wpm"}
+
+
+def _apply_ablation(c: ml_collections.ConfigDict, name: str) -> None:
+    if c.policy != "wavelet":
+        raise ValueError(f"config variant {name!r} ablates the Wavelet Policy; it does not apply to policy {c.policy!r}")
+    c.model[_ABLATIONS[name]] = False
 
 
 def _apply_finetune(c: ml_collections.ConfigDict) -> None:

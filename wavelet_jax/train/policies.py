@@ -23,10 +23,11 @@ import jax.numpy as jnp
 import ml_collections
 
 from wavelet_jax import losses
+from wavelet_jax.models.act import ACT, ACTConfig
 from wavelet_jax.models.common import trainable_mask
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
 
-__all__ = ["PolicyDef", "WaveletPolicyDef", "POLICIES", "build_policy", "model_config_from"]
+__all__ = ["PolicyDef", "WaveletPolicyDef", "ACTPolicyDef", "POLICIES", "build_policy", "model_config_from"]
 
 FROZEN_COLLECTIONS = ("batch_stats",)
 
@@ -131,7 +132,57 @@ def _build_wavelet(config: ml_collections.ConfigDict) -> WaveletPolicyDef:
     )
 
 
-POLICIES: dict[str, Callable[[ml_collections.ConfigDict], PolicyDef]] = {"wavelet": _build_wavelet}
+@dataclasses.dataclass(frozen=True)
+class ACTPolicyDef(PolicyDef):
+    """The ACT baseline: masked L1 on the chunk + kl_weight * KL(q(z | qpos, actions) || N(0, I)).
+
+    Training samples z from the posterior; ``train=False`` (validation) and ``act`` decode with the
+    prior mean z = 0, the path used in rollouts.
+    """
+
+    cfg: ACTConfig = None
+    kl_weight: float = 10.0
+
+    @property
+    def module(self) -> ACT:
+        return ACT(self.cfg)
+
+    def init(self, key, batch):
+        pkey, dkey, zkey = jax.random.split(key, 3)
+        return self.module.init(
+            {"params": pkey, "dropout": dkey, "latent": zkey},
+            batch["images"], batch["qpos"], batch["actions"], batch["is_pad"], train=False,
+        )
+
+    def loss(self, params, consts, batch, key, train=True):
+        variables = self.variables(params, consts)
+        dkey, zkey = jax.random.split(key)
+        pred, mu, logvar = self.module.apply(
+            variables, batch["images"], batch["qpos"], batch["actions"], batch["is_pad"], train=train,
+            rngs={"dropout": dkey, "latent": zkey} if train else None,
+        )
+        l1 = losses.masked_l1(pred, batch["actions"], batch["is_pad"])
+        kl = losses.kl_standard_normal(mu, logvar)
+        loss = l1 + self.kl_weight * kl
+        return loss, {"loss": loss, "l1": l1, "kl": kl}
+
+    def encode_world(self, variables, backgrounds):
+        return self.module.apply(variables, backgrounds, method="encode_world")
+
+    def act(self, variables, images, qpos, memory):
+        return self.module.apply(variables, images, qpos, memory, method="act")
+
+
+def _build_act(config: ml_collections.ConfigDict) -> ACTPolicyDef:
+    loss = config.get("loss", ml_collections.ConfigDict())
+    return ACTPolicyDef(
+        name="act",
+        cfg=ACTConfig.from_dict(model_config_from(config)),
+        kl_weight=float(loss.get("kl_weight", 10.0)),
+    )
+
+
+POLICIES: dict[str, Callable[[ml_collections.ConfigDict], PolicyDef]] = {"wavelet": _build_wavelet, "act": _build_act}
 
 
 def build_policy(config: ml_collections.ConfigDict) -> PolicyDef:
