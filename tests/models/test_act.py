@@ -254,6 +254,7 @@ class _FakeEnv:
         return self._state(action, state.t + 1, reward)
 
 
+@pytest.mark.slow  # about two minutes on the shared 2-core CPU (a whole train_and_evaluate run)
 def test_act_trains_with_train_and_evaluate_and_rolls_out(tmp_path):
     from tests.train.common import run_train_subprocess, write_dataset
     from wavelet_jax.evaluation.harness import Execution, PolicyController, make_rollout

@@ -71,6 +71,7 @@ def test_variant_switches():
         common.get_config("insertion", "no_haar")
 
 
+@pytest.mark.slow  # about a minute each on the shared 2-core CPU (compiling the full tiny model)
 @pytest.mark.parametrize(
     "arg",
     [
@@ -140,6 +141,7 @@ def decoder_init():
     return h_t, params
 
 
+@pytest.mark.slow  # about 10 s each on the shared 2-core CPU
 @pytest.mark.parametrize("basis", wavelets.WAVELET_BASES)
 def test_basis_trains(basis, data, decoder_init):
     batch, stats = data
