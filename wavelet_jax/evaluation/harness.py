@@ -164,5 +164,37 @@ def run_episodes(rollout, params, num_episodes: int, batch_size: int, seed: int,
         "max_reward": np.concatenate([o["max_reward"] for o in outs]),
     }
     if "frames" in outs[0]:
+        v = outs[0]["frames"].shape[1]
         result["frames"] = outs[0]["frames"]
+        result["stage_curve"] = outs[0]["stage_curve"][:, :v]
     return result
+
+
+class TrainingEvaluator:
+    """Success rates during training (``config.eval.every``): built once, compiled once, then
+    called with the train state (leading seed axis) every M steps."""
+
+    def __init__(self, config, pdef, stats):
+        import envs
+
+        env_cfg = dict(config.env.to_dict()) if "env" in config else {}
+        env_cfg["bg_occlusion"] = tuple(env_cfg.get("bg_occlusion", (0.0, 0.0)))
+        self.env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras), **env_cfg)
+        ev = config.eval
+        self.episodes = int(ev.episodes)
+        self.batch_size = int(min(ev.batch_size, ev.episodes))
+        self.seed = int(ev.seed)
+        self.pdef = pdef
+        execution = Execution(mode=ev.execution, k=float(ev.ensemble_k), chunk_steps=int(ev.chunk_steps))
+        self.rollout = make_rollout(self.env, PolicyController(pdef, stats, tuple(config.cameras)), execution)
+
+    def __call__(self, state) -> dict:
+        num_seeds = jax.tree.leaves(state.params)[0].shape[0]
+        rates = []
+        for i in range(num_seeds):
+            params = jax.tree.map(lambda x: x[i], state.params)
+            consts = jax.tree.map(lambda x: x[i], state.consts)
+            res = run_episodes(self.rollout, self.pdef.variables(params, consts), self.episodes, self.batch_size, self.seed)
+            rates.append(100.0 * res["stages"].mean(axis=0))
+        rates = np.asarray(rates)  # [S, 3]
+        return {f"success_{name}": rates[:, j] for j, name in enumerate(self.env.stage_names)}

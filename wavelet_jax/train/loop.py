@@ -348,6 +348,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     pbar = tqdm(total=num_steps, initial=start_step, desc=f"train {config.task}", unit="step",
                 disable=jax.process_index() != 0 or not config.get("progress", True), dynamic_ncols=True)
     step = start_step
+    evaluator = None
     try:
         while step < num_steps:
             if on_device:
@@ -370,7 +371,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 val = validate(step)
                 pbar.set_postfix(loss=f"{float(np.mean(mean['loss'])):.4f}", val=f"{float(np.mean(val)):.4f}")
             if do_eval:
-                _rollout_eval(config, pdef, state, stats, step, writer)
+                if evaluator is None:
+                    from wavelet_jax.evaluation.harness import TrainingEvaluator
+
+                    evaluator = TrainingEvaluator(config, pdef, stats)
+                writer.write(step, "eval", evaluator(state))
             if do_ckpt:
                 save_latest(step)
                 last_saved = step
@@ -393,11 +398,3 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if jax.process_index() == 0:
         write_json_atomic(workdir / "summary.json", summary)
     return summary
-
-
-def _rollout_eval(config, pdef, state, stats, step, writer) -> None:
-    """Success rates of the current parameters in the simulator (``config.eval``)."""
-    from wavelet_jax.evaluation import harness
-
-    result = harness.evaluate_state(config, pdef, state, stats)
-    writer.write(step, "eval", result)

@@ -1,0 +1,72 @@
+"""Evaluate trained policies in the batched MJX simulator.
+
+  python evaluate.py --workdir runs/insertion [--episodes 100] [--seeds all|0,3]
+      [--checkpoint best|latest|STEP] [--table-color white] [--wpm-occlusion 0.06:0.10]
+      [--video 4] [--out DIR]
+  python evaluate.py --sweep 'runs/*' [--out runs/sweep]
+  python evaluate.py --policy scripted --task insertion [--episodes 100]
+
+Writes eval.json, eval.md (per-stage success: mean +- std over seeds, 95% Wilson intervals),
+success.png and videos/episode_<i>.mp4 (with the reached stage overlaid) to --out (default
+<workdir>/eval/<checkpoint>). Every seed sees the same test episodes (spawns from --eval-seed).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from absl import app, flags
+
+flags.DEFINE_string("workdir", None, "Training workdir to evaluate (rebuilt from the workdir alone).")
+flags.DEFINE_string("sweep", None, "Glob of workdirs to evaluate into one comparison table, e.g. 'runs/*'.")
+flags.DEFINE_enum("policy", "learned", ["learned", "scripted"], "learned (from --workdir) or the scripted upper bound.")
+flags.DEFINE_string("task", None, "Task (required with --policy scripted; checked against the workdir otherwise).")
+flags.DEFINE_integer("episodes", 100, "Test episodes per seed.")
+flags.DEFINE_string("seeds", "all", "Seed indices of the run to evaluate: all, or e.g. 0,3.")
+flags.DEFINE_string("checkpoint", "best", "best (best validation), latest, or a step number.")
+flags.DEFINE_string("table_color", None, "Table colour shift: default, black, purple or white.")
+flags.DEFINE_string("wpm_occlusion", None, "Square mask on the background image: area fraction LO:HI, e.g. 0.06:0.10.")
+flags.DEFINE_integer("video", 0, "Write MP4s of the first N episodes (first evaluated seed).")
+flags.DEFINE_string("out", None, "Output directory.")
+flags.DEFINE_integer("batch_size", None, "Episodes simulated at once (default: the run config's eval.batch_size).")
+flags.DEFINE_integer("eval_seed", None, "Seed of the test-episode spawns (default: the run config's eval.seed).")
+flags.DEFINE_string("image", "120x160", "Image size HxW for --policy scripted.")
+FLAGS = flags.FLAGS
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    from wavelet_jax.evaluation.evaluate import EvaluationError, evaluate_scripted, evaluate_workdir, sweep
+
+    try:
+        if FLAGS.policy == "scripted":
+            if not FLAGS.task:
+                raise EvaluationError("--policy scripted needs --task")
+            h, w = (int(v) for v in FLAGS.image.lower().split("x"))
+            r = evaluate_scripted(FLAGS.task, episodes=FLAGS.episodes, image_size=(h, w), video=FLAGS.video,
+                                  out=FLAGS.out, table_color=FLAGS.table_color,
+                                  eval_seed=10_000 if FLAGS.eval_seed is None else FLAGS.eval_seed)
+        elif FLAGS.sweep:
+            r = sweep(FLAGS.sweep, out=FLAGS.out or "runs/sweep", episodes=FLAGS.episodes, seeds=FLAGS.seeds,
+                      checkpoint=FLAGS.checkpoint, table_color=FLAGS.table_color, wpm_occlusion=FLAGS.wpm_occlusion,
+                      batch_size=FLAGS.batch_size, eval_seed=FLAGS.eval_seed)
+            print(open(f"{r['out']}/sweep.md").read())
+            return 0
+        elif FLAGS.workdir:
+            r = evaluate_workdir(FLAGS.workdir, episodes=FLAGS.episodes, seeds=FLAGS.seeds, checkpoint=FLAGS.checkpoint,
+                                 table_color=FLAGS.table_color, wpm_occlusion=FLAGS.wpm_occlusion, video=FLAGS.video,
+                                 out=FLAGS.out, batch_size=FLAGS.batch_size, task=FLAGS.task, eval_seed=FLAGS.eval_seed)
+        else:
+            raise EvaluationError("give --workdir, --sweep or --policy scripted --task T")
+    except EvaluationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    from wavelet_jax.evaluation.report import table_markdown
+
+    print(table_markdown(r["title"], r["table"]))
+    return 0
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,213 @@
+"""Evaluation of workdirs (``evaluate.py``): per-stage success tables, videos, charts, sweeps.
+
+  evaluate_workdir("runs/insertion", episodes=100, seeds="all", checkpoint="best")
+  evaluate_scripted("insertion", episodes=100)
+  sweep("runs/*")
+
+Every input is checked before any simulation starts (workdir, checkpoint, task and camera set,
+table colour, occlusion range).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from wavelet_jax.evaluation import report
+from wavelet_jax.evaluation.harness import Execution, PolicyController, make_rollout, run_episodes
+
+__all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep", "parse_occlusion", "execution_of"]
+
+
+class EvaluationError(ValueError):
+    """Bad evaluation input; raised before any work starts."""
+
+
+TABLE_COLORS = ("default", "black", "purple", "white")
+
+
+def parse_occlusion(text: str | None) -> tuple[float, float] | None:
+    """"0.06:0.10" -> (0.06, 0.10); a single number means a fixed fraction."""
+    if text in (None, ""):
+        return None
+    try:
+        parts = [float(p) for p in str(text).split(":")]
+    except ValueError:
+        raise EvaluationError(f"--wpm-occlusion {text!r}: expected LO:HI fractions, e.g. 0.06:0.10") from None
+    lo, hi = (parts[0], parts[0]) if len(parts) == 1 else parts[:2]
+    if len(parts) > 2 or not (0.0 <= lo <= hi <= 1.0):
+        raise EvaluationError(f"--wpm-occlusion {text!r}: need 0 <= LO <= HI <= 1 (area fractions of the background image)")
+    return lo, hi
+
+
+def _check_color(color: str | None) -> None:
+    if color is not None and color not in TABLE_COLORS:
+        raise EvaluationError(f"--table-color {color!r} is not one of {TABLE_COLORS}")
+
+
+def execution_of(config) -> Execution:
+    ev = config.get("eval", {})
+    return Execution(mode=ev.get("execution", "ensemble"), k=float(ev.get("ensemble_k", 0.01)),
+                     chunk_steps=int(ev.get("chunk_steps", 10)))
+
+
+def parse_seeds(seeds: str | Sequence[int] | None, available: int) -> list[int] | None:
+    if seeds in (None, "all"):
+        return None
+    idx = [int(s) for s in seeds.split(",")] if isinstance(seeds, str) else [int(s) for s in seeds]
+    for i in idx:
+        if not 0 <= i < available:
+            raise EvaluationError(f"--seeds {seeds}: seed index {i} out of range (the run trained {available} seeds)")
+    return idx
+
+
+def _env_overrides(config, table_color, occlusion) -> dict:
+    env_cfg = dict(config.get("env", {}).to_dict()) if "env" in config else {}
+    if table_color is not None:
+        env_cfg["table_color"] = table_color
+    if occlusion is not None:
+        env_cfg["bg_occlusion"] = tuple(occlusion)
+    env_cfg["bg_occlusion"] = tuple(env_cfg.get("bg_occlusion", (0.0, 0.0)))
+    return env_cfg
+
+
+def _write_outputs(out: Path, title: str, table: dict, extra: dict, frames=None, curves=None, stage_names=(), fps=20) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    result = dict(extra, title=title, table=table)
+    report.write_json(out / "eval.json", result)
+    (out / "eval.md").write_text(report.table_markdown(title, table))
+    report.bar_chart(out / "success.png", title, {title: table})
+    videos = []
+    if frames is not None:
+        vdir = out / "videos"
+        vdir.mkdir(exist_ok=True)
+        for i in range(frames.shape[1]):
+            path = vdir / f"episode_{i}.mp4"
+            n = report.write_video(path, frames[:, i], curves[:, i], stage_names, fps)
+            videos.append({"path": str(path), "frames": n})
+        result["videos"] = videos
+        report.write_json(out / "eval.json", result)
+    return result
+
+
+def evaluate_workdir(
+    workdir: str | os.PathLike,
+    *,
+    episodes: int = 100,
+    seeds: str | Sequence[int] | None = "all",
+    checkpoint: str | int = "best",
+    table_color: str | None = None,
+    wpm_occlusion: str | tuple | None = None,
+    video: int = 0,
+    out: str | os.PathLike | None = None,
+    batch_size: int | None = None,
+    task: str | None = None,
+    cameras: Sequence[str] | None = None,
+    eval_seed: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Evaluates each selected seed of a workdir on the same ``episodes`` test episodes."""
+    from wavelet_jax.train import checkpoint as ckpt
+
+    _check_color(table_color)
+    occlusion = parse_occlusion(wpm_occlusion) if not isinstance(wpm_occlusion, tuple) else wpm_occlusion
+    if episodes < 1:
+        raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
+    workdir = Path(workdir)
+    try:
+        meta = ckpt.load_meta(workdir)
+    except ckpt.CheckpointError as e:
+        raise EvaluationError(str(e)) from None
+    import ml_collections
+
+    config = ml_collections.ConfigDict(meta["config"])
+    if task is not None and task != config.task:
+        raise EvaluationError(f"{workdir} holds a '{config.task}' policy; it cannot be evaluated on task '{task}'")
+    if cameras is not None and tuple(cameras) != tuple(config.cameras):
+        raise EvaluationError(
+            f"{workdir} was trained on cameras {tuple(config.cameras)}; asked to evaluate on {tuple(cameras)}"
+        )
+    seed_idx = parse_seeds(seeds, len(meta["seeds"]))
+    try:
+        pol = ckpt.load_policy(workdir, checkpoint, seed_idx)
+    except ckpt.CheckpointError as e:
+        raise EvaluationError(str(e)) from None
+
+    import envs
+
+    env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
+                    **_env_overrides(config, table_color, occlusion))
+    ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
+    execution = execution_of(config)
+    bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
+    rollout = make_rollout(env, ctrl, execution, video_episodes=min(video, bs))
+    eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
+    per_seed, frames, curves, t0 = [], None, None, time.time()
+    bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
+    for i, seed in enumerate(pol.seeds):
+        res = run_episodes(rollout, pol.seed_variables(i), episodes, bs, eval_seed, progress=bar)
+        per_seed.append(res["stages"])
+        if i == 0 and video:
+            frames = res.get("frames")
+            curves = res.get("stage_curve")
+    bar.close()
+    table = report.stage_table(per_seed, env.stage_names)
+    title = f"{config.policy} / {config.task} ({pol.source} checkpoint, step {pol.step})"
+    extra = {
+        "workdir": str(workdir), "task": config.task, "method": config.policy, "seeds": pol.seeds,
+        "checkpoint": pol.source, "step": pol.step, "episodes": episodes, "eval_seed": eval_seed,
+        "execution": execution.__dict__, "table_color": table_color or config.env.get("table_color", "default"),
+        "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
+        "device": jax.devices()[0].device_kind,
+    }
+    out = Path(out) if out is not None else workdir / "eval" / f"{pol.source}"
+    return _write_outputs(out, title, table, extra, frames, curves, env.stage_names,
+                          fps=int(round(1.0 / env.control_dt)))
+
+
+def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), cameras=("top",), video: int = 0,
+                      out=None, batch_size: int = 50, eval_seed: int = 10_000, table_color=None, progress=True) -> dict:
+    """The scripted policy through the same harness (the upper bound)."""
+    _check_color(table_color)
+    import envs
+    from envs import scripted
+
+    overrides = {"table_color": table_color} if table_color else {}
+    env = envs.make(task, image_size=tuple(image_size), cameras=tuple(cameras), **overrides)
+    ctrl = scripted.ScriptedController(env)
+    rollout = make_rollout(env, ctrl, Execution("chunk", chunk_steps=1), video_episodes=min(video, batch_size))
+    bar = tqdm(total=episodes, desc=f"eval scripted {task}", unit="ep", disable=not progress)
+    t0 = time.time()
+    res = run_episodes(rollout, None, episodes, min(batch_size, episodes), eval_seed, progress=bar)
+    bar.close()
+    table = report.stage_table([res["stages"]], env.stage_names)
+    extra = {"task": task, "method": "scripted", "episodes": episodes, "eval_seed": eval_seed,
+             "wall_time_s": time.time() - t0, "device": jax.devices()[0].device_kind}
+    out = Path(out) if out is not None else Path("runs") / f"scripted_{task}" / "eval"
+    return _write_outputs(out, f"scripted / {task}", table, extra, res.get("frames"), res.get("stage_curve"),
+                          env.stage_names, fps=int(round(1.0 / env.control_dt)))
+
+
+def sweep(pattern: str, out: str | os.PathLike = "runs/sweep", **kwargs) -> dict:
+    """Evaluates every workdir matching ``pattern`` -> one method x task x stage table."""
+    dirs = sorted(p for p in glob.glob(pattern) if (Path(p) / "config.json").exists())
+    if not dirs:
+        raise EvaluationError(f"--sweep {pattern!r} matches no workdir (a directory with config.json)")
+    rows = []
+    for d in dirs:
+        r = evaluate_workdir(d, **kwargs)
+        rows.append({"method": r["method"], "task": r["task"], "workdir": d, "table": r["table"]})
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report.write_json(out / "sweep.json", {"pattern": pattern, "rows": rows})
+    (out / "sweep.md").write_text(report.sweep_markdown(rows))
+    return {"rows": rows, "out": str(out)}
