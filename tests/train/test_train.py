@@ -23,22 +23,6 @@ def data_dir(tmp_path_factory):
     return write_dataset(tmp_path_factory.mktemp("train_data"))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache(tmp_path_factory):
-    # Runs in this module compile the same programs many times; share them through the cache,
-    # also with the subprocesses (JAX_COMPILATION_CACHE_DIR).
-    d = str(tmp_path_factory.mktemp("jax_cache"))
-    old = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = d
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    yield d
-    jax.config.update("jax_compilation_cache_dir", old)
-    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
-    os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
-
-
 def _leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 

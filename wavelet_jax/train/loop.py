@@ -114,10 +114,6 @@ def _loader_kwargs(config) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
-def _seed_keys(seeds) -> jax.Array:
-    return jnp.stack([jax.random.key_data(jax.random.key(int(s))) for s in seeds])
-
-
 def _data_keys(seeds) -> jax.Array:
     # A stream separate from the init/dropout keys: the device sampler's key of step t is
     # fold_in(data_key, t).
@@ -213,21 +209,27 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
         pretrained = load_pretrained(config, abstract_vars)
 
-    def init_one(key_data):
-        key = jax.random.wrap_key_data(key_data)
+    def init_one(seed):
         variables = None
         if pretrained is not None:
-            variables = pdef.init(jax.random.fold_in(key, 1), example)
-            variables = pretrained(variables)
-        return create_train_state(pdef, tx, key, example, variables=variables)
+            variables = pretrained(pdef.init(jax.random.key(seed, impl="rbg"), example))
+        return create_train_state(pdef, tx, seed, example, variables=variables)
 
     layout = make_layout(S, B, config.get("sharding", "auto") if jax.process_count() == 1 else "data")
-    keys = _seed_keys(seeds)
-    abstract_state = jax.eval_shape(jax.vmap(init_one), keys)
+    abstract_one = jax.eval_shape(init_one, jnp.int32(0))
+    abstract_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct((S,) + x.shape, x.dtype), abstract_one)
     state_sharding = jax.tree.map(lambda _: layout.state, abstract_state)
     abstract_state = jax.tree.map(
         lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract_state, state_sharding
     )
+
+    def fresh_state():
+        # One seed at a time through one compiled init: a seed's initial state does not depend on
+        # how many seeds the run has.
+        init_jit = jax.jit(init_one)
+        states = [jax.device_get(init_jit(jnp.int32(s))) for s in seeds]
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *states)
+        return jax.device_put(stacked, state_sharding)
 
     # ---- input -----------------------------------------------------------------------------------
     on_device = config.data.get("loader", "grain") == "device"
@@ -252,7 +254,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         print(f"resuming {workdir} from step {step0}", flush=True)
     else:
         step0 = 0
-        state = jax.jit(jax.vmap(init_one), out_shardings=state_sharding)(keys)
+        state = fresh_state()
     start_step = int(step0)
 
     # ---- compiled steps --------------------------------------------------------------------

@@ -65,23 +65,26 @@ def make_optimizer(config: ml_collections.ConfigDict, trainable) -> optax.Gradie
 
 
 def create_train_state(
-    pdef: PolicyDef, tx: optax.GradientTransformation, key: jax.Array, example_batch, variables=None
+    pdef: PolicyDef, tx: optax.GradientTransformation, seed, example_batch, variables=None
 ) -> TrainState:
-    """A fresh state from ``key`` (parameter init key and the run's dropout root key).
+    """A fresh state of one seed (an int, or a traced int32 scalar under jit).
 
-    ``variables`` (e.g. with imported ImageNet weights) replaces the random initialisation.
+    Parameters are initialised from an ``rbg`` key (XLA compiles its generator far faster than
+    threefry's, which matters for the first run on a CPU); the dropout root key is a threefry key,
+    whose draws are the same whether or not the step is vmapped over seeds. ``variables`` (e.g. with
+    imported ImageNet weights) replaces the random initialisation.
     """
-    init_key, rng = jax.random.split(key)
     if variables is None:
-        variables = pdef.init(init_key, example_batch)
+        variables = pdef.init(jax.random.key(seed, impl="rbg"), example_batch)
     params = variables["params"]
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
         opt_state=tx.init(params),
         consts=pdef.consts(variables),
-        rng=jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng,
-        best_params=params,
+        rng=jax.random.key_data(jax.random.fold_in(jax.random.key(seed), 1)),
+        # A distinct buffer: ``params`` is donated to the train step while ``best_params`` lives on.
+        best_params=jax.tree.map(jnp.copy, params),
         best_val=jnp.full((), jnp.inf, jnp.float32),
         best_step=jnp.full((), -1, jnp.int32),
     )

@@ -1,0 +1,109 @@
+"""Training-step throughput: samples/s of the jitted train step, and the cost of vmapped seeds.
+
+  python bench/train_throughput.py [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
+      [--seeds 1,4,10] [--repeats 20] [--out bench/results/train_throughput.json]
+
+The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
+model and the optimizer, not the input pipeline. Reports, per compute dtype, samples/s at one seed
+and, per seed count S, the wall time of one vmapped step of S seeds and its ratio to one seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench.common import machine, time_fn, write_result  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--image", default="480x640", help="HxW of the camera image")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--cameras", type=int, default=1)
+    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--seeds", default="1,4,10", help="seed counts S for the vmapped-seed timing")
+    p.add_argument("--seed-dtype", default="bfloat16", help="compute dtype of the seed timing")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
+    p.add_argument("--out", default="bench/results/train_throughput.json")
+    args = p.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from configs import common
+    from wavelet_jax.data.stats import NormStats
+    from wavelet_jax.train.policies import build_policy, zeros_batch
+    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
+
+    h, w = (int(v) for v in args.image.lower().split("x"))
+    cams = ("top", "angle", "left_wrist", "right_wrist")[: args.cameras]
+    stats = NormStats(np.zeros(14, np.float32), np.ones(14, np.float32), np.zeros(14, np.float32), np.ones(14, np.float32))
+
+    def setup(dtype: str, num_seeds: int):
+        config = common.get_config("insertion", "smoke" if args.tiny else None)
+        config.image_size = (h, w)
+        config.cameras = cams
+        config.model.dtype = dtype
+        config.batch_size = args.batch
+        pdef = build_policy(config)
+        example = zeros_batch(config, 1)
+        abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
+        tx = make_optimizer(config, pdef.trainable(abstract))
+        init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
+        states = [init(jnp.int32(s)) for s in range(num_seeds)]
+        state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+        rng = np.random.default_rng(0)
+        b = zeros_batch(config, args.batch)
+        batch = {
+            "images": rng.integers(0, 256, b["images"].shape, dtype=np.uint8),
+            "background": rng.integers(0, 256, b["background"].shape, dtype=np.uint8),
+            "qpos": rng.normal(size=b["qpos"].shape).astype(np.float32),
+            "actions": rng.normal(size=b["actions"].shape).astype(np.float32),
+            "is_pad": np.zeros(b["is_pad"].shape, bool),
+        }
+        batch = jax.device_put({k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in batch.items()})
+        step = jax.jit(jax.vmap(make_train_step(pdef, tx, stats)), donate_argnums=0)
+        return state, batch, step
+
+    def measure(dtype: str, num_seeds: int) -> dict:
+        state, batch, step = setup(dtype, num_seeds)
+        holder = [state]
+
+        def run():
+            holder[0], m = step(holder[0], batch)
+            jax.block_until_ready(m["loss"])
+
+        t = time_fn(run, warmup=2, repeats=args.repeats)
+        return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"])
+
+    result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
+              "tiny_model": args.tiny, "dtypes": {}, "seeds": {}}
+    jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
+    for kind, dtype, s in tqdm(jobs, desc="train throughput"):
+        r = measure(dtype, s)
+        if kind == "dtype":
+            result["dtypes"][dtype] = r
+        else:
+            result["seeds"][str(s)] = r
+    one = result["seeds"].get("1")
+    if one:
+        for s, r in result["seeds"].items():
+            r["cost_vs_one_seed"] = r["median_s"] / one["median_s"]
+    print(f"{'what':>22} {'ms/step':>9} {'samples/s':>10}")
+    for d, r in result["dtypes"].items():
+        print(f"{'1 seed ' + d:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}")
+    for s, r in result["seeds"].items():
+        print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  x{r.get('cost_vs_one_seed', 1):.2f}")
+    write_result(args.out, result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
