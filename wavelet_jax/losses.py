@@ -55,18 +55,21 @@ def safe_norm(sq: jax.Array) -> jax.Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def _sum_sq(tree) -> jax.Array:
+def _flatten(tree) -> jax.Array:
+    """All leaves as one float32 vector (one op per leaf instead of several: cheaper to compile)."""
     leaves = jax.tree.leaves(tree)
-    return sum((jnp.sum(jnp.square(x.astype(jnp.float32))) for x in leaves), jnp.zeros((), jnp.float32))
+    if not leaves:
+        return jnp.zeros((0,), jnp.float32)
+    return jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves])
 
 
 def relative_drift(params, params_init, eps: float = WPA_EPS) -> jax.Array:
     """``r = ||theta - theta0||_2 / (||theta0||_2 + eps)`` over all leaves flattened together."""
     if jax.tree.structure(params) != jax.tree.structure(params_init):
         raise ValueError("relative_drift: params and params_init have different tree structures")
-    params_init = jax.lax.stop_gradient(params_init)
-    diff = jax.tree.map(lambda a, b: a.astype(jnp.float32) - b.astype(jnp.float32), params, params_init)
-    return safe_norm(_sum_sq(diff)) / (jnp.sqrt(_sum_sq(params_init)) + eps)
+    theta = _flatten(params)
+    theta0 = jax.lax.stop_gradient(_flatten(params_init))
+    return safe_norm(jnp.sum(jnp.square(theta - theta0))) / (jnp.sqrt(jnp.sum(jnp.square(theta0))) + eps)
 
 
 def wpa_loss(bg_params, bg_params_init, rho_l: float = RHO_L, rho_u: float = RHO_U, eps: float = WPA_EPS) -> jax.Array:

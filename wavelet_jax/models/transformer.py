@@ -2,8 +2,9 @@
 
 The layers follow the PyTorch ``nn.TransformerEncoderLayer`` / ``nn.TransformerDecoderLayer``
 arrangement that the ACT family uses (post-norm, ReLU, dropout on attention weights, on each
-residual branch and inside the feed-forward). Stacks of identical layers are ``nn.scan``-ned (one
-compiled layer body, parameters stacked on a leading ``layers`` axis) and can be rematerialised.
+residual branch and inside the feed-forward). Stacks of identical layers are ``nn.scan``-ned by default (one
+compiled layer body, parameters stacked on a leading ``layers`` axis) or unrolled, and can be
+rematerialised.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ __all__ = [
     "DecoderLayer",
     "TransformerEncoder",
     "TransformerDecoder",
+    "ParallelDecoders",
     "CrossAttentionBlock",
 ]
 
@@ -119,7 +121,9 @@ class EncoderLayer(nn.Module):
 class DecoderLayer(nn.Module):
     """Post-norm decoder layer: self-attention, cross-attention to ``memory``, feed-forward.
 
-    ``__call__(x [B, n, d], memory [B, N, d]) -> (x, None)`` (scan-shaped, memory broadcast).
+    ``__call__(x [B, n, d], (memory [B, N, d], valid [n] bool or None)) -> (x, None)`` (scan-shaped;
+    memory and mask broadcast). ``valid`` marks real query tokens; padded ones are hidden from the
+    self-attention keys, so the real tokens' outputs do not depend on the padding.
     """
 
     d_model: int
@@ -130,31 +134,46 @@ class DecoderLayer(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, memory):
+    def __call__(self, x, context):
+        memory, valid = context
         drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=self.deterministic)  # noqa: E731
         att = lambda name: _attention(name, self.num_heads, self.d_model, self.dropout, self.deterministic, self.dtype)  # noqa: E731
-        x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(att("self_attn")(x, x)))
+        mask = None if valid is None else valid[None, None, None, :]  # [1, 1, 1(q), n(k)]
+        x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(att("self_attn")(x, x, mask=mask)))
         x = nn.LayerNorm(dtype=self.dtype, name="norm2")(x + drop(att("cross_attn")(x, memory)))
         f = FeedForward(self.d_model, self.ff_dim, self.dropout, self.deterministic, self.dtype, name="ff")(x)
         x = nn.LayerNorm(dtype=self.dtype, name="norm3")(x + drop(f))
         return x, None
 
 
-def _stack(layer_cls, num_layers: int, remat: bool, memory_broadcast: bool):
+def _run_layers(layer_cls, num_layers: int, scan: bool, remat: bool, args: tuple, x, context):
+    """Apply ``num_layers`` copies of ``layer_cls(*args)`` to ``x`` (each also gets ``context``).
+
+    ``scan=True``: one ``nn.scan`` over the layers (compiled once; parameters stacked under
+    ``layers`` on a leading axis). ``scan=False``: a Python loop (``layers_0``, ``layers_1``, ...), which
+    lets XLA fuse across layers and avoids a loop for shallow stacks. Must be called inside a
+    compact method.
+    """
     cls = nn.remat(layer_cls) if remat else layer_cls
-    return nn.scan(
-        cls,
-        variable_axes={"params": 0},
-        split_rngs={"params": True, "dropout": True},
-        in_axes=nn.broadcast if memory_broadcast else 0,
-        length=num_layers,
-    )
+    if scan:
+        stack = nn.scan(
+            cls,
+            variable_axes={"params": 0},
+            split_rngs={"params": True, "dropout": True},
+            in_axes=nn.broadcast,  # the context (memory, mask) is shared by all layers
+            length=num_layers,
+        )
+        x, _ = stack(*args, name="layers")(x, context)
+        return x
+    for i in range(num_layers):
+        x, _ = cls(*args, name=f"layers_{i}")(x, context)
+    return x
 
 
 class TransformerEncoder(nn.Module):
-    """``num_layers`` scanned ``EncoderLayer``s: ``[B, N, d] -> [B, N, d]``.
+    """``num_layers`` post-norm ``EncoderLayer``s: ``[B, N, d] -> [B, N, d]``.
 
-    Parameters sit under ``layers`` with a leading axis of size ``num_layers``.
+    Parameters sit under ``layers`` (leading axis ``num_layers``) when ``scan``, else ``layers_i``.
     """
 
     num_layers: int
@@ -163,19 +182,22 @@ class TransformerEncoder(nn.Module):
     ff_dim: int
     dropout: float = 0.1
     remat: bool = False
+    scan: bool = True
     dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
         if self.num_layers < 1:
             return x
-        stack = _stack(EncoderLayer, self.num_layers, self.remat, memory_broadcast=True)
-        x, _ = stack(self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype, name="layers")(x, None)
-        return x
+        args = (self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype)
+        return _run_layers(EncoderLayer, self.num_layers, self.scan, self.remat, args, x, None)
 
 
 class TransformerDecoder(nn.Module):
-    """``num_layers`` scanned ``DecoderLayer``s: ``(x [B, n, d], memory [B, N, d]) -> [B, n, d]``."""
+    """``num_layers`` post-norm ``DecoderLayer``s: ``(x [B, n, d], memory [B, N, d]) -> [B, n, d]``.
+
+    ``valid`` (bool ``[n]``, optional) marks real query tokens when ``x`` is padded.
+    """
 
     num_layers: int
     d_model: int
@@ -183,15 +205,73 @@ class TransformerDecoder(nn.Module):
     ff_dim: int
     dropout: float = 0.1
     remat: bool = False
+    scan: bool = True
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, memory, deterministic: bool = True):
+    def __call__(self, x, memory, deterministic: bool = True, valid=None):
         if self.num_layers < 1:
             raise ValueError(f"TransformerDecoder needs at least one layer, got num_layers = {self.num_layers}")
-        stack = _stack(DecoderLayer, self.num_layers, self.remat, memory_broadcast=True)
-        x, _ = stack(self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype, name="layers")(x, memory)
-        return x
+        args = (self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype)
+        return _run_layers(DecoderLayer, self.num_layers, self.scan, self.remat, args, x, (memory, valid))
+
+
+class _DecoderWithMode(nn.Module):
+    """A ``TransformerDecoder`` with the train/eval mode fixed as an attribute (for ``nn.vmap``)."""
+
+    num_layers: int
+    d_model: int
+    num_heads: int
+    ff_dim: int
+    dropout: float
+    remat: bool
+    scan: bool
+    deterministic: bool
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, memory, valid):
+        dec = TransformerDecoder(self.num_layers, self.d_model, self.num_heads, self.ff_dim, self.dropout,
+                                 self.remat, self.scan, self.dtype, name="decoder")
+        return dec(x, memory, deterministic=self.deterministic, valid=valid)
+
+
+class ParallelDecoders(nn.Module):
+    """``num_decoders`` independent decoders (own weights each) run as one vmapped computation.
+
+    ``__call__(x [n, B, L, d], memory [B, N, d], valid [n, L] bool) -> [n, B, L, d]``: decoder ``i``
+    reads ``x[i]`` (sequences padded to a common length ``L``, ``valid`` marking the real tokens)
+    and attends to the same memory. Equal to ``n`` separate decoders on the unpadded sequences, but
+    compiled once and launched as batched kernels. Parameters sit under ``decoders/decoder`` with a
+    leading axis of size ``num_decoders``.
+    """
+
+    num_decoders: int
+    num_layers: int
+    d_model: int
+    num_heads: int
+    ff_dim: int
+    dropout: float = 0.1
+    remat: bool = False
+    scan: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, memory, valid, deterministic: bool = True):
+        if x.shape[0] != self.num_decoders or valid.shape != x.shape[:1] + x.shape[2:3]:
+            raise ValueError(
+                f"ParallelDecoders: x {x.shape} / valid {valid.shape} do not match num_decoders = {self.num_decoders}"
+            )
+        vmapped = nn.vmap(
+            _DecoderWithMode,
+            variable_axes={"params": 0},
+            split_rngs={"params": True, "dropout": True},
+            in_axes=(0, None, 0),
+            out_axes=0,
+            axis_size=self.num_decoders,
+        )
+        return vmapped(self.num_layers, self.d_model, self.num_heads, self.ff_dim, self.dropout, self.remat,
+                       self.scan, deterministic, self.dtype, name="decoders")(x, memory, valid)
 
 
 class CrossAttentionBlock(nn.Module):

@@ -1,0 +1,284 @@
+"""The Wavelet Policy model: size, entry points, training, ablations, input checks."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from configs import common
+from wavelet_jax import losses
+from wavelet_jax.models import policy as P
+from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
+from wavelet_jax.summary import abstract_variables, count_params
+
+PAPER_1CAM = 18.20e6
+PAPER_2CAM = 25.31e6
+
+
+# ------------------------------------------------------------------------------------------------
+# Configuration
+# ------------------------------------------------------------------------------------------------
+
+
+def test_config_dict_keys_are_policy_config_fields():
+    fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    for cfg_dict in (common.model_config(), common.tiny_model_config()):
+        assert set(cfg_dict.keys()) == fields
+    # The paper preset and the dataclass defaults agree value by value.
+    assert PolicyConfig.from_dict(common.model_config()) == PolicyConfig()
+    cfg = PolicyConfig.from_dict(common.tiny_model_config())
+    assert hash(cfg) == hash(PolicyConfig.from_dict(cfg.to_dict()))
+    with pytest.raises(ValueError, match="unknown keys.*'widht'"):
+        PolicyConfig.from_dict({"widht": 3})
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ({"horizon": 36}, r"horizon H = 36 is not divisible by 2\*\*S = 8"),
+        ({"wavelet": "db7"}, "wavelet 'db7'"),
+        ({"norm": "batch"}, "norm 'batch'"),
+        ({"dtype": "int8"}, "dtype 'int8'"),
+        ({"num_heads": 5}, "not divisible by num_heads 5"),
+    ],
+)
+def test_bad_config_raises(override, match):
+    with pytest.raises(ValueError, match=match):
+        PolicyConfig(**override)
+
+
+# ------------------------------------------------------------------------------------------------
+# Size of the paper configuration (abstract: nothing is allocated)
+# ------------------------------------------------------------------------------------------------
+
+
+def test_paper_parameter_count():
+    one = count_params(abstract_variables(PolicyConfig())["params"])
+    two = count_params(abstract_variables(PolicyConfig(num_cameras=2))["params"])
+    print(f"\nparameters: 1 camera {one / 1e6:.2f} M (paper 18.20 M), 2 cameras {two / 1e6:.2f} M (paper 25.31 M)")
+    assert abs(one - PAPER_1CAM) / PAPER_1CAM < 0.10
+    assert two > one
+
+
+def test_paper_data_flow_shapes():
+    cfg = PolicyConfig()
+    model = WaveletPolicy(cfg)
+    images = jax.ShapeDtypeStruct((1, 1, 480, 640, 3), jnp.uint8)
+    qpos = jax.ShapeDtypeStruct((1, 14), jnp.float32)
+    variables = abstract_variables(cfg)
+    out, state = jax.eval_shape(
+        lambda v, i, q: model.apply(v, i, q, i, mutable=["intermediates"]), variables, images, qpos
+    )
+    inter = state["intermediates"]
+    assert out.shape == (1, 40, 14) and out.dtype == jnp.float32
+    assert inter["trunk_map"][0].shape == (1, 1, 15, 20, 512)
+    assert inter["aux_map"][0].shape == (1, 1, 15, 20, 216)
+    assert inter["tokenizer"]["fused_map"][0].shape == (1, 15, 20, 512)
+    assert inter["X_t"][0].shape == (1, 39, 64)
+    assert inter["M_wp"][0].shape == (1, cfg.memory_tokens, 64)
+    assert inter["H_t"][0].shape == (1, cfg.memory_tokens + 39, 64)
+    assert inter["Z"][0].shape == (1, 40, 64)
+    assert [s.shape[1] for s in inter["subbands"][0]] == [5, 5, 10, 20]
+    # The background encoder is where the WPA loss looks for it.
+    assert "background_encoder" in variables["params"]["world_memory"]
+
+
+# ------------------------------------------------------------------------------------------------
+# Entry points: the per-step path never touches the background encoder
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_fns(tiny_cfg, helpers):
+    """Jitted entry points of the tiny model, compiled once for this module."""
+    model = WaveletPolicy(tiny_cfg)
+    jit = helpers.fast_jit
+    return {
+        "model": model,
+        "jit": jit,
+        "encode_world": jit(lambda v, bg: P.encode_world(model, v, bg)),
+        "act": jit(lambda v, i, q, m: P.act(model, v, i, q, m)),
+        "forward": jit(lambda v, i, q, bg: model.apply(v, i, q, bg)),
+    }
+
+
+def _without_world_memory(variables):
+    params = dict(variables["params"])
+    del params["world_memory"]  # background encoder, W_f and W_m all absent
+    return {"params": params}
+
+
+def test_act_runs_without_world_memory_params(tiny_cfg, tiny_batch, tiny_variables, tiny_fns):
+    b = tiny_batch
+    memory = tiny_fns["encode_world"](tiny_variables, b["background"])
+    assert memory.shape == (2, tiny_cfg.memory_tokens, tiny_cfg.d_model)
+    act_vars = _without_world_memory(tiny_variables)
+    actions = tiny_fns["act"](act_vars, b["images"], b["qpos"], memory)
+    assert actions.shape == (2, tiny_cfg.horizon, tiny_cfg.action_dim)
+    full = tiny_fns["forward"](tiny_variables, b["images"], b["qpos"], b["background"])
+    np.testing.assert_allclose(actions, full, rtol=1e-5, atol=1e-5)
+    # The memory matters: another one changes the actions.
+    other = tiny_fns["act"](act_vars, b["images"], b["qpos"], memory + 1.0)
+    assert np.abs(np.asarray(other - actions)).max() > 1e-4
+
+
+def test_per_step_loss_gives_background_encoder_zero_gradient(tiny_cfg, tiny_batch, tiny_variables, tiny_fns):
+    model = tiny_fns["model"]
+    b = tiny_batch
+    params = tiny_variables["params"]
+    memory = tiny_fns["encode_world"](tiny_variables, b["background"])
+
+    # Differentiate the per-step loss with respect to the world-memory parameters (and, as a
+    # control, the action head); everything else is held fixed.
+    def step_loss(sub):
+        pred = model.apply({"params": {**params, **sub}}, b["images"], b["qpos"], memory, method="act")
+        return losses.masked_l1(pred, b["actions"], b["is_pad"])
+
+    sub = {"world_memory": params["world_memory"], "action_head": params["action_head"]}
+    g = tiny_fns["jit"](jax.grad(step_loss))(sub)
+    norm = lambda t: float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(t)))  # noqa: E731
+    assert norm(g["world_memory"]["background_encoder"]) == 0.0
+    assert norm(g["world_memory"]) == 0.0
+    assert norm(g["action_head"]) > 0
+
+
+# ------------------------------------------------------------------------------------------------
+# Training on a fixed batch
+# ------------------------------------------------------------------------------------------------
+
+
+def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, tiny_fns, helpers):
+    model = tiny_fns["model"]
+    b = tiny_batch
+    params = tiny_variables["params"]
+    bg_init = losses.background_params(params)
+    # One flat parameter vector for the optimiser: the same AdamW, far fewer ops to compile.
+    tx = optax.flatten(optax.adamw(2e-3, weight_decay=1e-4))
+    opt_state = tx.init(params)
+
+    def loss_fn(p, key):
+        pred = model.apply({"params": p}, b["images"], b["qpos"], b["background"], train=True, rngs={"dropout": key})
+        return losses.policy_loss(pred, b["actions"], b["is_pad"], p, bg_init)
+
+    @tiny_fns["jit"]
+    def step(p, s, key):
+        (_, metrics), g = jax.value_and_grad(loss_fn, has_aux=True)(p, key)
+        updates, s = tx.update(g, s, p)
+        return optax.apply_updates(p, updates), s, metrics
+
+    def eval_loss(p):  # deterministic (no dropout) L1 on the batch, through the shared forward
+        pred = tiny_fns["forward"]({"params": p}, b["images"], b["qpos"], b["background"])
+        return float(losses.masked_l1(pred, b["actions"], b["is_pad"]))
+
+    initial = eval_loss(params)
+    key = helpers.init_key(1)  # dropout masks (unsafe_rbg: cheaper to compile)
+    for i in range(30):
+        params, opt_state, metrics = step(params, opt_state, jax.random.fold_in(key, i))
+        assert np.isfinite(float(metrics["loss"]))
+    final = eval_loss(params)
+    print(f"\ntiny training: L1 {initial:.4f} -> {final:.4f}, r_bg {float(metrics['r_bg']):.4f}")
+    assert final < 0.5 * initial
+    # The full forward trains the background encoder too (its drift enters the WPA term).
+    assert float(metrics["r_bg"]) > 0
+
+
+# ------------------------------------------------------------------------------------------------
+# Ablations and variants: each builds and runs (host-filled weights, eager forward pass)
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        {"use_wavelet": False},
+        {"use_se2md": False},
+        {"use_wpm": False},
+        {"wavelet": "sym5", "norm": "frozen_bn"},
+        {"wavelet": "bior2.4", "levels": 2, "shared_backbone": True, "num_cameras": 2, "scan_layers": False},
+    ],
+    ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()),
+)
+def test_variants_run(tiny_cfg, helpers, override):
+    cfg = dataclasses.replace(tiny_cfg, **override)
+    model = WaveletPolicy(cfg)
+    b = helpers.make_inputs(cfg, batch=2, seed=3)
+    variables = helpers.host_variables(model, b["images"], b["qpos"], b["background"])
+    params = variables["params"]
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
+    if not cfg.use_wpm:
+        assert "world_memory" not in params
+    if not cfg.use_wavelet:
+        assert "decoder" in params and not any(k.startswith("se2md") for k in params)
+    if not cfg.use_se2md:
+        assert "shared_decoder" in params and not any(k.startswith("se2md") for k in params)
+    if cfg.shared_backbone:
+        assert "backbone" in params and "backbones_0" not in params
+    if cfg.norm == "frozen_bn":
+        assert "batch_stats" in variables
+    if not cfg.scan_layers:
+        assert "layers_0" in params["encoder"] and "layers" not in params["encoder"]
+    memory, actions = helpers.fast_jit(
+        lambda v, bg, i, q: (lambda m: (m, model.apply(v, i, q, m, method="act")))(model.apply(v, bg, method="encode_world"))
+    )(variables, b["background"], b["images"], b["qpos"])
+    assert actions.shape == (2, cfg.horizon, cfg.action_dim) and actions.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(actions)))
+    assert memory.shape == (2, cfg.memory_tokens if cfg.use_wpm else 0, cfg.d_model)
+
+
+def test_bfloat16_compute_keeps_float32_params(tiny_cfg):
+    cfg = dataclasses.replace(tiny_cfg, dtype="bfloat16")
+    model = WaveletPolicy(cfg)
+    variables = abstract_variables(cfg)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(variables))
+    images = jax.ShapeDtypeStruct((2, 1, 64, 64, 3), jnp.uint8)
+    qpos = jax.ShapeDtypeStruct((2, 14), jnp.float32)
+    out, state = jax.eval_shape(lambda v, i, q: model.apply(v, i, q, i, mutable=["intermediates"]), variables, images, qpos)
+    assert out.dtype == jnp.float32  # actions are returned in float32
+    inter = state["intermediates"]
+    assert inter["X_t"][0].dtype == jnp.bfloat16 and inter["H_t"][0].dtype == jnp.bfloat16
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad inputs
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def abstract_tiny(tiny_cfg):
+    return abstract_variables(tiny_cfg)
+
+
+def _sds(shape, dtype=jnp.uint8):
+    return jax.ShapeDtypeStruct(shape, dtype)
+
+
+@pytest.mark.parametrize(
+    "images,qpos,match",
+    [
+        ((2, 1, 48, 64, 3), (2, 14), r"image size 48x64 .* image_size 64x64"),
+        ((2, 2, 64, 64, 3), (2, 14), r"2 cameras .* num_cameras = 1"),
+        ((2, 64, 64, 3), (2, 14), r"\[B, C, H, W, 3\]"),
+        ((2, 1, 64, 64, 3), (2, 12), r"qpos has shape \(2, 12\); expected \[B, qpos_dim\] = \[2, 14\]"),
+    ],
+)
+def test_bad_inputs_raise(tiny_cfg, abstract_tiny, images, qpos, match):
+    model = WaveletPolicy(tiny_cfg)
+    mem = _sds((2, tiny_cfg.memory_tokens, tiny_cfg.d_model), jnp.float32)
+    with pytest.raises(ValueError, match=match):
+        jax.eval_shape(lambda v, i, q, m: model.apply(v, i, q, m, method="act"),
+                       abstract_tiny, _sds(images), _sds(qpos, jnp.float32), mem)
+
+
+def test_bad_memory_and_backgrounds_raise(tiny_cfg, abstract_tiny):
+    model = WaveletPolicy(tiny_cfg)
+    img, q = _sds((2, 1, 64, 64, 3)), _sds((2, 14), jnp.float32)
+    with pytest.raises(ValueError, match=r"memory has shape \(2, 3, 32\); expected \[B, K, d\] = \[2, 2, 32\]"):
+        jax.eval_shape(lambda v, i, q, m: model.apply(v, i, q, m, method="act"),
+                       abstract_tiny, img, q, _sds((2, 3, 32), jnp.float32))
+    with pytest.raises(ValueError, match="memory is None"):
+        jax.eval_shape(lambda v, i, q: model.apply(v, i, q, None, method="act"), abstract_tiny, img, q)
+    with pytest.raises(ValueError, match=r"backgrounds image size 32x64"):
+        jax.eval_shape(lambda v, b: model.apply(v, b, method="encode_world"), abstract_tiny, _sds((2, 1, 32, 64, 3)))

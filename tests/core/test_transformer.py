@@ -1,0 +1,61 @@
+"""Transformer blocks: the vmapped subband decoders equal separate decoders on unpadded inputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wavelet_jax.models.transformer import (
+    ParallelDecoders,
+    TransformerDecoder,
+    TransformerEncoder,
+    sine_encoding_1d,
+    sine_encoding_2d,
+)
+
+
+def test_parallel_decoders_equal_separate_decoders(helpers):
+    lengths = [2, 3, 5]
+    d, longest, batch = 16, 5, 2
+    rng = np.random.default_rng(0)
+    seqs = [jnp.asarray(rng.normal(size=(batch, n, d)), jnp.float32) for n in lengths]
+    memory = jnp.asarray(rng.normal(size=(batch, 7, d)), jnp.float32)
+    x = jnp.stack([jnp.pad(s, ((0, 0), (0, longest - s.shape[1]), (0, 0))) for s in seqs])
+    valid = jnp.asarray(np.arange(longest)[None] < np.asarray(lengths)[:, None])
+    par = ParallelDecoders(len(lengths), 2, d, 4, 32, dropout=0.0, scan=False)
+    variables = helpers.host_variables(par, x, memory, valid)
+    run = helpers.fast_jit(par.apply)
+    out = run(variables, x, memory, valid)
+    single = TransformerDecoder(2, d, 4, 32, dropout=0.0, scan=False)
+    stacked = variables["params"]["decoders"]["decoder"]
+    for i, s in enumerate(seqs):
+        p_i = jax.tree.map(lambda a: a[i], stacked)
+        ref = helpers.fast_jit(single.apply)({"params": p_i}, s, memory)
+        np.testing.assert_allclose(out[i, :, : lengths[i]], ref, rtol=1e-5, atol=1e-5)
+    # Garbage in the padding does not leak into the real tokens.
+    x_bad = jnp.where(valid[:, None, :, None], x, 1e3)
+    np.testing.assert_allclose(run(variables, x_bad, memory, valid)[0, :, :2], out[0, :, :2], atol=1e-5)
+    # The decoders have their own weights.
+    k = stacked["layers_0"]["ff"]["linear1"]["kernel"]
+    assert k.shape[0] == len(lengths) and not np.allclose(k[0], k[1])
+
+
+def test_scanned_and_unrolled_stacks_agree(helpers):
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 6, 16)), jnp.float32)
+    scanned = TransformerEncoder(3, 16, 4, 32, dropout=0.0)
+    unrolled = TransformerEncoder(3, 16, 4, 32, dropout=0.0, scan=False)
+    v = helpers.host_variables(scanned, x)
+    layers = v["params"]["layers"]
+    v_unrolled = {"params": {f"layers_{i}": jax.tree.map(lambda a: a[i], layers) for i in range(3)}}
+    assert jax.tree.structure(v_unrolled) == jax.tree.structure(jax.eval_shape(unrolled.init, jax.random.key(0), x))
+    np.testing.assert_allclose(helpers.fast_jit(scanned.apply)(v, x), helpers.fast_jit(unrolled.apply)(v_unrolled, x), rtol=1e-5, atol=1e-5)
+
+
+def test_sine_encodings():
+    e1 = sine_encoding_1d(10, 8)
+    assert e1.shape == (10, 8) and np.allclose(e1[0, 1::2], 1.0) and np.allclose(e1[0, 0::2], 0.0)
+    e2 = sine_encoding_2d(3, 4, 16)
+    assert e2.shape == (3, 4, 16)
+    # Row half depends only on the row, column half only on the column; all positions differ.
+    assert np.allclose(e2[:, 0, :8], e2[:, 3, :8]) and np.allclose(e2[0, :, 8:], e2[2, :, 8:])
+    flat = e2.reshape(12, 16)
+    assert len({tuple(np.round(r, 5)) for r in flat}) == 12

@@ -1,0 +1,354 @@
+"""Wavelet Policy (Linen): visual tokens + World Prior Memory -> shared encoder -> horizon queries
+-> wavelet subbands -> SE2MD decoders -> inverse transform -> action chunk.
+
+Data flow for one control step (paper, Method; shapes at 480x640, one camera, defaults):
+
+  images uint8 [B, C, 480, 640, 3] -> ImageNet normalisation -> ResNet18 trunk per camera
+      -> [B, C, 15, 20, 512] ++ auxiliary map [.., 216] -> 1x1 conv -> 512 -> 300 tokens
+      -> condense to L = 39 -> d_v = 64 -> views concatenated [B, 39, 64 C] -> Dense -> X_t [B, 39, d]
+  backgrounds [B, C, 480, 640, 3] -> EfficientNet-B0 -> W_f -> W_m -> M_wp [B, K, d]   (once per rollout)
+  H_t = Enc([M_wp; X_t] + P_enc)                                    [B, K + 39, d]
+  Z   = CrossAttn(Q, H_t), Q learned                                 [B, H, d]
+  [U_3, V_3, V_2, V_1] = Haar(Z) along the horizon                  [B, 5|5|10|20, d]
+  R_hat = Pi_R(Dec_R(R + P_R, H_t)) per subband (SE2MD)
+  U_hat^(0) = inverse Haar(R_hat), actions = g_a(U_hat^(0))           [B, H, D]
+
+Entry points: ``encode_world`` (backgrounds -> memory) and ``act`` (images, qpos, memory ->
+actions; never touches the background encoder), and ``__call__`` for training (both).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wavelet_jax import wavelets
+from wavelet_jax.models.efficientnet import EfficientNetB0
+from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
+from wavelet_jax.models.tokens import AuxiliaryMap, VisualTokenizer, WorldPriorMemory
+from wavelet_jax.models.transformer import (
+    CrossAttentionBlock,
+    ParallelDecoders,
+    TransformerDecoder,
+    TransformerEncoder,
+    sine_encoding_1d,
+)
+
+__all__ = ["PolicyConfig", "WaveletPolicy", "encode_world", "act"]
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+_NORMS = ("group", "frozen_bn")
+BACKBONE_STRIDE = 32
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """Every size of the Wavelet Policy. Frozen and hashable (it is a Linen attribute).
+
+    Defaults are the paper's (Table "Key hyperparameters") and, where it is silent, the authors'
+    public release (d, heads, feed-forward, encoder depth) or our choice (K, decoder depth, the
+    auxiliary-map split), picked so the one-camera model has the paper's 18.20 M parameters.
+    """
+
+    # Observation / action sizes.
+    image_size: tuple[int, int] = (480, 640)  # (H, W) of every camera image and background
+    num_cameras: int = 1
+    qpos_dim: int = 14
+    action_dim: int = 14  # D
+    horizon: int = 40  # H
+    # Wavelet transform along the horizon.
+    levels: int = 3  # S
+    wavelet: str = "haar"  # "haar" = reshape lifting; others through the periodised filter bank
+    # Visual trunk and tokens.
+    backbone_width: int = 64  # ResNet18 stem width (64 = standard; 8 * width channels out)
+    shared_backbone: bool = False  # False: one ResNet18 per camera (nearer the paper's 2-camera count)
+    norm: str = "group"  # "group" (from scratch) or "frozen_bn" (imported ImageNet weights)
+    token_dim: int = 512  # channels after the 1x1 projection of [trunk map; aux map]
+    aux_pos_dim: int = 128  # 2-D sine positional encoding channels of the aux map
+    aux_cam_dim: int = 32  # learned camera-view embedding channels
+    aux_qpos_dim: int = 56  # robot-state embedding channels (128 + 32 + 56 = 216)
+    num_tokens: int = 39  # L
+    condense_kernel: int = 3
+    view_dim: int = 64  # d_v
+    # World Prior Memory.
+    use_wpm: bool = True
+    memory_tokens: int = 8  # K
+    memory_fused_dim: int = 128  # width of m_wp (output of W_f)
+    bg_width_mult: float = 1.0  # EfficientNet-B0 multipliers (tiny presets shrink them)
+    bg_depth_mult: float = 1.0
+    # Transformer.
+    d_model: int = 64  # d
+    num_heads: int = 16
+    ff_dim: int = 2048
+    enc_layers: int = 4
+    dec_layers: int = 1  # layers of each SE2MD subband decoder
+    dropout: float = 0.1
+    # Ablations.
+    use_wavelet: bool = True  # False: one decoder on Z, no transform
+    use_se2md: bool = True  # False: one shared decoder over all subbands (concatenated)
+    # Compute.
+    dtype: str = "float32"  # compute dtype; parameters are always float32
+    remat: bool = False  # rematerialise transformer layers (saves activation memory)
+    scan_layers: bool = True  # nn.scan identical transformer layers (False: unrolled, layers_i)
+
+    def __post_init__(self):
+        # Lists (from JSON / ConfigDict) become tuples so the config stays hashable.
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"PolicyConfig.image_size must be (height, width) > 0, got {self.image_size}")
+        for name in ("num_cameras", "qpos_dim", "action_dim", "horizon", "levels", "num_tokens", "view_dim",
+                     "d_model", "num_heads", "ff_dim", "token_dim", "backbone_width", "memory_tokens",
+                     "memory_fused_dim", "dec_layers", "condense_kernel"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.horizon % (2**self.levels):
+            raise ValueError(
+                f"PolicyConfig.horizon H = {self.horizon} is not divisible by 2**S = {2**self.levels} "
+                f"(levels S = {self.levels})"
+            )
+        if self.wavelet not in wavelets.WAVELET_BASES:
+            raise ValueError(f"PolicyConfig.wavelet {self.wavelet!r} is not one of {wavelets.WAVELET_BASES}")
+        if self.norm not in _NORMS:
+            raise ValueError(f"PolicyConfig.norm {self.norm!r} is not one of {_NORMS}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"PolicyConfig.dtype {self.dtype!r} is not one of {tuple(_DTYPES)}")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"PolicyConfig.d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+        if self.aux_pos_dim % 4:
+            raise ValueError(f"PolicyConfig.aux_pos_dim {self.aux_pos_dim} must be divisible by 4")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"PolicyConfig.dropout {self.dropout} must be in [0, 1)")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PolicyConfig":
+        """Build from a mapping (e.g. an ml_collections ``ConfigDict``); unknown keys raise."""
+        d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"PolicyConfig.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["image_size"] = list(self.image_size)
+        return d
+
+    @property
+    def compute_dtype(self):
+        return _DTYPES[self.dtype]
+
+    @property
+    def feature_grid(self) -> tuple[int, int]:
+        """(h, w) of the trunk map: ceil(H / 32), ceil(W / 32) (15 x 20 at 480 x 640)."""
+        return tuple(math.ceil(s / BACKBONE_STRIDE) for s in self.image_size)
+
+    @property
+    def band_lengths(self) -> list[int]:
+        """Horizon lengths of [U_S, V_S, ..., V_1] (5, 5, 10, 20 for H = 40, S = 3)."""
+        return wavelets.band_lengths(self.horizon, self.levels)
+
+
+def _check_images(x, cfg: PolicyConfig, what: str) -> None:
+    shape = tuple(x.shape)
+    h, w = cfg.image_size
+    if len(shape) != 5:
+        raise ValueError(f"{what} must have shape [B, C, H, W, 3] = [B, {cfg.num_cameras}, {h}, {w}, 3], got {shape}")
+    if shape[1] != cfg.num_cameras:
+        raise ValueError(f"{what} has {shape[1]} cameras (shape {shape}); the config expects num_cameras = {cfg.num_cameras}")
+    if shape[2:4] != (h, w):
+        raise ValueError(f"{what} image size {shape[2]}x{shape[3]} (shape {shape}) does not match the config's image_size {h}x{w}")
+    if shape[4] != 3:
+        raise ValueError(f"{what} must have 3 colour channels last, got shape {shape}")
+
+
+def _check_qpos(qpos, cfg: PolicyConfig, batch: int) -> None:
+    shape = tuple(qpos.shape)
+    if shape != (batch, cfg.qpos_dim):
+        raise ValueError(f"qpos has shape {shape}; expected [B, qpos_dim] = [{batch}, {cfg.qpos_dim}]")
+
+
+class WaveletPolicy(nn.Module):
+    """The Wavelet Policy. ``init(rngs, images, qpos, backgrounds)``; see the module docstring.
+
+    Inputs: images / backgrounds uint8 (or float 0..255) ``[B, C, H, W, 3]``; qpos normalised
+    float ``[B, qpos_dim]``. Output: actions float32 ``[B, H, D]`` (normalised action space).
+    Randomness: ``rngs={"dropout": key}`` when ``train=True``.
+    """
+
+    cfg: PolicyConfig
+
+    def setup(self):
+        cfg = self.cfg
+        dt = cfg.compute_dtype
+        if cfg.shared_backbone:
+            self.backbone = ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt)
+        else:
+            self.backbones = [
+                ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt) for _ in range(cfg.num_cameras)
+            ]
+        self.auxiliary = AuxiliaryMap(cfg.num_cameras, cfg.aux_pos_dim, cfg.aux_cam_dim, cfg.aux_qpos_dim, dtype=dt)
+        self.tokenizer = VisualTokenizer(cfg.token_dim, cfg.num_tokens, cfg.condense_kernel, cfg.view_dim, dtype=dt)
+        self.view_proj = nn.Dense(cfg.d_model, dtype=dt)
+        if cfg.use_wpm:
+            self.world_memory = WorldPriorMemory(
+                background_encoder=EfficientNetB0(
+                    width_mult=cfg.bg_width_mult, depth_mult=cfg.bg_depth_mult, norm=cfg.norm, dtype=dt
+                ),
+                num_tokens=cfg.memory_tokens,
+                d_model=cfg.d_model,
+                fused_dim=cfg.memory_fused_dim,
+                dtype=dt,
+            )
+        tf = dict(d_model=cfg.d_model, num_heads=cfg.num_heads, ff_dim=cfg.ff_dim, dropout=cfg.dropout,
+                  remat=cfg.remat, scan=cfg.scan_layers, dtype=dt)
+        self.encoder = TransformerEncoder(cfg.enc_layers, **tf)
+        self.horizon_queries = self.param(
+            "horizon_queries", nn.initializers.normal(stddev=1.0), (cfg.horizon, cfg.d_model)
+        )
+        self.query_attn = CrossAttentionBlock(cfg.d_model, cfg.num_heads, cfg.dropout, dtype=dt)
+        pos_init = nn.initializers.normal(stddev=0.02)
+        if not cfg.use_wavelet:
+            self.decoder = TransformerDecoder(cfg.dec_layers, **tf)
+            self.decoder_pos = self.param("decoder_pos", pos_init, (cfg.horizon, cfg.d_model))
+            self.decoder_proj = nn.Dense(cfg.d_model, dtype=dt)
+        else:
+            lengths = cfg.band_lengths
+            # Scale-specific positional encodings P_R, one per subband (also in the shared-decoder
+            # ablation, so the one decoder can tell the scales apart).
+            self.band_pos = [self.param(f"band_pos_{r}", pos_init, (n, cfg.d_model)) for r, n in enumerate(lengths)]
+            if cfg.use_se2md:
+                # One decoder per subband (own weights), run as one vmapped computation over the
+                # subbands padded to the longest; leading parameter axis = [U_S, V_S, ..., V_1].
+                self.se2md_decoders = ParallelDecoders(len(lengths), cfg.dec_layers, **tf)
+                self.band_proj = nn.vmap(  # Pi_R, one Dense per subband
+                    nn.Dense, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0,
+                    axis_size=len(lengths),
+                )(cfg.d_model, dtype=dt)
+            else:
+                self.shared_decoder = TransformerDecoder(cfg.dec_layers, **tf)
+                self.shared_proj = nn.Dense(cfg.d_model, dtype=dt)
+        self.action_head = nn.Dense(cfg.action_dim, dtype=dt)  # g_a
+
+    # ----------------------------------------------------------------------------------------
+    # World Prior Memory (once per rollout)
+    # ----------------------------------------------------------------------------------------
+
+    def encode_world(self, backgrounds: jax.Array, train: bool = False) -> jax.Array:
+        """Background images ``[B, C, H, W, 3]`` -> memory tokens ``M_wp [B, K, d]``.
+
+        Without WPM (``use_wpm=False``) returns an empty ``[B, 0, d]`` memory.
+        """
+        cfg = self.cfg
+        _check_images(backgrounds, cfg, "backgrounds")
+        b = backgrounds.shape[0]
+        if not cfg.use_wpm:
+            return jnp.zeros((b, 0, cfg.d_model), jnp.float32)
+        x = normalize_imagenet(backgrounds, dtype=cfg.compute_dtype)
+        memory = self.world_memory(x, train=train)
+        self.sow("intermediates", "M_wp", memory)
+        return memory.astype(jnp.float32)
+
+    # ----------------------------------------------------------------------------------------
+    # Per-step path
+    # ----------------------------------------------------------------------------------------
+
+    def visual_tokens(self, images: jax.Array, qpos: jax.Array) -> jax.Array:
+        """Camera images ``[B, C, H, W, 3]`` and qpos ``[B, D_q]`` -> ``X_t [B, L, d]``."""
+        cfg = self.cfg
+        b, c = images.shape[:2]
+        x = normalize_imagenet(images, dtype=cfg.compute_dtype)  # [B, C, H, W, 3]
+        if cfg.shared_backbone:
+            feats = self.backbone(x.reshape((b * c,) + x.shape[2:]))
+            feats = feats.reshape((b, c) + feats.shape[1:])
+        else:
+            feats = jnp.stack([self.backbones[i](x[:, i]) for i in range(c)], axis=1)
+        grid = feats.shape[2:4]
+        if grid != cfg.feature_grid:
+            raise ValueError(f"trunk map grid {grid} differs from the expected {cfg.feature_grid}")
+        self.sow("intermediates", "trunk_map", feats)
+        aux = self.auxiliary(qpos, grid)  # [B, C, h, w, 216]
+        self.sow("intermediates", "aux_map", aux)
+        flat = lambda t: t.reshape((b * c,) + t.shape[2:])  # noqa: E731
+        tokens = self.tokenizer(flat(feats), flat(aux))  # [B*C, L, d_v]
+        # Views side by side along the width: [B, L, C * d_v] (camera-major within a token).
+        tokens = tokens.reshape(b, c, cfg.num_tokens, cfg.view_dim).transpose(0, 2, 1, 3)
+        tokens = tokens.reshape(b, cfg.num_tokens, c * cfg.view_dim)
+        self.sow("intermediates", "view_tokens", tokens)
+        x_t = self.view_proj(tokens)
+        self.sow("intermediates", "X_t", x_t)
+        return x_t
+
+    def _decode(self, z: jax.Array, h_t: jax.Array, deterministic: bool) -> jax.Array:
+        """Latent action tokens ``Z [B, H, d]`` -> reconstructed latent ``U_hat^(0) [B, H, d]``."""
+        cfg = self.cfg
+        if not cfg.use_wavelet:
+            y = self.decoder(z + self.decoder_pos.astype(z.dtype), h_t, deterministic=deterministic)
+            return self.decoder_proj(y)
+        bands = wavelets.analysis(z, cfg.wavelet, cfg.levels, axis=1)
+        self.sow("intermediates", "subbands", tuple(bands))
+        queries = [r + p.astype(r.dtype) for r, p in zip(bands, self.band_pos)]
+        lengths = cfg.band_lengths
+        if cfg.use_se2md:
+            longest = max(lengths)
+            padded = jnp.stack([jnp.pad(q, ((0, 0), (0, longest - q.shape[1]), (0, 0))) for q in queries])
+            valid = jnp.asarray(np.arange(longest)[None, :] < np.asarray(lengths)[:, None])  # [R, longest]
+            y = self.band_proj(self.se2md_decoders(padded, h_t, valid, deterministic=deterministic))
+            preds = [y[r, :, :n] for r, n in enumerate(lengths)]
+        else:
+            y = self.shared_proj(self.shared_decoder(jnp.concatenate(queries, axis=1), h_t, deterministic=deterministic))
+            splits = [sum(lengths[: r + 1]) for r in range(len(lengths) - 1)]
+            preds = jnp.split(y, splits, axis=1)
+        self.sow("intermediates", "decoded_subbands", tuple(preds))
+        return wavelets.synthesis(preds, cfg.wavelet, axis=1)
+
+    def act(self, images: jax.Array, qpos: jax.Array, memory: jax.Array | None, train: bool = False) -> jax.Array:
+        """One control step: ``images [B, C, H, W, 3]``, ``qpos [B, D_q]``, ``memory [B, K, d]``
+        (from ``encode_world``; None or ``[B, 0, d]`` without WPM) -> actions ``[B, H, D]`` float32."""
+        cfg = self.cfg
+        _check_images(images, cfg, "images")
+        b = images.shape[0]
+        _check_qpos(qpos, cfg, b)
+        dt = cfg.compute_dtype
+        k = cfg.memory_tokens if cfg.use_wpm else 0
+        if memory is None:
+            if k:
+                raise ValueError(f"act: memory is None but the config uses WPM (expected [B, K, d] = [{b}, {k}, {cfg.d_model}])")
+            memory = jnp.zeros((b, 0, cfg.d_model), dt)
+        if tuple(memory.shape) != (b, k, cfg.d_model):
+            raise ValueError(f"act: memory has shape {tuple(memory.shape)}; expected [B, K, d] = [{b}, {k}, {cfg.d_model}] (from encode_world)")
+        deterministic = not train
+
+        x_t = self.visual_tokens(images, qpos)
+        x = jnp.concatenate([memory.astype(dt), x_t], axis=1)  # [M_wp; X_t]
+        x = x + jnp.asarray(sine_encoding_1d(x.shape[1], cfg.d_model), dt)  # P_enc
+        h_t = self.encoder(x, deterministic=deterministic)
+        self.sow("intermediates", "H_t", h_t)
+        q = jnp.broadcast_to(self.horizon_queries.astype(dt), (b, cfg.horizon, cfg.d_model))
+        z = self.query_attn(q, h_t, deterministic=deterministic)
+        self.sow("intermediates", "Z", z)
+        u0 = self._decode(z, h_t, deterministic)
+        self.sow("intermediates", "U0_hat", u0)
+        return self.action_head(u0).astype(jnp.float32)
+
+    def __call__(self, images: jax.Array, qpos: jax.Array, backgrounds: jax.Array, train: bool = False) -> jax.Array:
+        """Training / full forward: ``encode_world`` then ``act`` -> actions ``[B, H, D]``."""
+        memory = self.encode_world(backgrounds, train=train)
+        return self.act(images, qpos, memory, train=train)
+
+
+def encode_world(model: WaveletPolicy, variables, backgrounds: jax.Array) -> jax.Array:
+    """Functional form of ``model.encode_world`` (inference): -> memory ``[B, K, d]``."""
+    return model.apply(variables, backgrounds, method="encode_world")
+
+
+def act(model: WaveletPolicy, variables, images: jax.Array, qpos: jax.Array, memory: jax.Array | None) -> jax.Array:
+    """Functional form of ``model.act`` (inference): -> actions ``[B, H, D]``."""
+    return model.apply(variables, images, qpos, memory, method="act")

@@ -1,0 +1,135 @@
+"""Visual tokens (per camera) and World Prior Memory tokens.
+
+Per camera (paper, "Multi-view Visual Feature Extraction"): the trunk's ``[h, w, C]`` map is
+concatenated with a 216-channel auxiliary map, projected 1x1 to 512, flattened to ``h*w`` tokens,
+condensed to ``L`` tokens and projected to ``d_v``.
+
+Auxiliary map split (the paper gives only the total of 216): 128 channels of fixed 2-D sine
+positional encoding, 32 channels of a learned camera-view embedding and 56 channels of a robot-state
+(qpos) embedding, the last two broadcast over the grid.
+
+Token condensation (``h*w`` -> ``L``): as in the authors' public release, the ``h*w`` tokens act as
+the input CHANNELS of a 1-D convolution with ``L`` output channels that slides (kernel 3, replicate
+padding) along the feature axis; it is a learned token mixing whose weights are shared across
+feature positions, with only ``L * h*w * 3`` parameters.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from wavelet_jax.models.transformer import sine_encoding_2d
+
+Dtype = Any
+
+__all__ = ["AuxiliaryMap", "VisualTokenizer", "TokenCondenser", "WorldPriorMemory"]
+
+
+class AuxiliaryMap(nn.Module):
+    """Auxiliary maps of all cameras ``[B, C, h, w, pos_dim + cam_dim + qpos_dim]``.
+
+    ``__call__(qpos [B, D_q], grid=(h, w))``: fixed 2-D sine encoding of the grid position, the
+    learned embedding of camera ``c`` and a Dense embedding of qpos, each broadcast over the grid.
+    """
+
+    num_cameras: int
+    pos_dim: int = 128
+    cam_dim: int = 32
+    qpos_dim: int = 56
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, qpos: jax.Array, grid: tuple[int, int]) -> jax.Array:
+        h, w = grid
+        b, c = qpos.shape[0], self.num_cameras
+        shape = (b, c, h, w)
+        parts = []
+        if self.pos_dim:
+            pos = jnp.asarray(sine_encoding_2d(h, w, self.pos_dim), self.dtype)
+            parts.append(jnp.broadcast_to(pos, shape + (self.pos_dim,)))
+        if self.cam_dim:
+            cam = self.param("camera_embedding", nn.initializers.normal(stddev=1.0), (c, self.cam_dim))
+            parts.append(jnp.broadcast_to(cam.astype(self.dtype)[None, :, None, None, :], shape + (self.cam_dim,)))
+        if self.qpos_dim:
+            q = nn.Dense(self.qpos_dim, dtype=self.dtype, name="qpos_embedding")(qpos.astype(self.dtype))
+            parts.append(jnp.broadcast_to(q[:, None, None, None, :], shape + (self.qpos_dim,)))
+        return jnp.concatenate(parts, axis=-1)
+
+
+class TokenCondenser(nn.Module):
+    """``[B, N, F] -> [B, L, F]``: tokens as channels of a kernel-``k`` 1-D conv along the feature axis.
+
+    Replicate padding keeps the feature length ``F``.
+    """
+
+    num_tokens: int
+    kernel: int = 3
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        left = (self.kernel - 1) // 2
+        right = self.kernel - 1 - left
+        y = jnp.swapaxes(x, 1, 2)  # [B, F, N]: F is the conv's spatial axis, N its channels
+        y = jnp.pad(y, ((0, 0), (left, right), (0, 0)), mode="edge")
+        y = nn.Conv(self.num_tokens, (self.kernel,), padding="VALID", dtype=self.dtype, name="conv")(y)
+        return jnp.swapaxes(y, 1, 2)
+
+
+class VisualTokenizer(nn.Module):
+    """Trunk map + auxiliary map -> ``[B, L, d_v]`` tokens for one camera (shared by all cameras).
+
+    ``__call__(features [B, h, w, C], aux [B, h, w, A])``: concat -> 1x1 conv to ``token_dim`` ->
+    flatten ``h*w`` tokens -> condense to ``L`` -> Dense to ``d_v`` -> LayerNorm.
+    """
+
+    token_dim: int = 512
+    num_tokens: int = 39
+    condense_kernel: int = 3
+    view_dim: int = 64
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, features: jax.Array, aux: jax.Array) -> jax.Array:
+        x = jnp.concatenate([features.astype(self.dtype), aux.astype(self.dtype)], axis=-1)
+        x = nn.Conv(self.token_dim, (1, 1), dtype=self.dtype, name="input_proj")(x)
+        b, h, w, f = x.shape
+        self.sow("intermediates", "fused_map", x)
+        x = x.reshape(b, h * w, f)
+        x = TokenCondenser(self.num_tokens, self.condense_kernel, self.dtype, name="condense")(x)
+        x = nn.Dense(self.view_dim, dtype=self.dtype, name="view_proj")(x)
+        return nn.LayerNorm(dtype=self.dtype, name="norm")(x)
+
+
+class WorldPriorMemory(nn.Module):
+    """World Prior Memory: background images -> ``K`` memory tokens ``[B, K, d]``.
+
+    ``m^(c) = E_bg(B^(c))`` with one background encoder (EfficientNet-B0) shared by all views;
+    ``m_wp = W_f [m^(1) || ... || m^(C)] + b_f``; ``M_wp = reshape(W_m m_wp + b_m)``.
+
+    ``background_encoder`` is passed in unbound (the caller configures it); its parameters live
+    under ``background_encoder`` inside this module. ``__call__(backgrounds [B, C, H, W, 3])`` takes
+    ImageNet-normalised float images.
+    """
+
+    background_encoder: nn.Module
+    num_tokens: int
+    d_model: int
+    fused_dim: int = 256
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, backgrounds: jax.Array, train: bool = False) -> jax.Array:
+        b, c = backgrounds.shape[:2]
+        x = backgrounds.reshape((b * c,) + backgrounds.shape[2:])
+        m = self.background_encoder(x, train=train)  # [B*C, F]
+        m = m.reshape(b, c * m.shape[-1])  # views concatenated in camera order
+        self.sow("intermediates", "view_descriptors", m)
+        m_wp = nn.Dense(self.fused_dim, dtype=self.dtype, name="W_f")(m)
+        self.sow("intermediates", "m_wp", m_wp)
+        tokens = nn.Dense(self.num_tokens * self.d_model, dtype=self.dtype, name="W_m")(m_wp)
+        return tokens.reshape(b, self.num_tokens, self.d_model)
