@@ -57,7 +57,8 @@ class _Fns:
 def tiny():
     model = ACT(TINY)
     images, qpos, actions, is_pad = _inputs(TINY)
-    keys = {"params": jax.random.key(0), "dropout": jax.random.key(1), "latent": jax.random.key(2)}
+    # rbg keys for the init, as the training loop uses: XLA compiles them far faster than threefry.
+    keys = {k: jax.random.key(i, impl="rbg") for i, k in enumerate(("params", "dropout", "latent"))}
     variables = jit(model.init)(keys, images, qpos, actions, is_pad)
     return model, variables, (images, qpos, actions, is_pad), _Fns(model)
 

@@ -31,6 +31,11 @@ BATCH = 4
 STEPS = 4
 
 
+def _init_key(seed: int) -> jax.Array:
+    # rbg keys for parameter init, as the training loop uses: XLA compiles them far faster.
+    return jax.random.key(seed, impl="rbg")
+
+
 def _config(arg: str):
     c = common.get_config("insertion", arg)
     c.batch_size = BATCH
@@ -86,14 +91,14 @@ def test_ablation_trains(arg, data):
     batch, stats = data
     c = _config(arg)
     pdef = build_policy(c)
-    variables = jit(pdef.init)(jax.random.key(0), batch)
+    variables = jit(pdef.init)(_init_key(0), batch)
     if "no_wavelet" in arg:
         assert "decoder" in variables["params"] and not any(k.startswith("se2md") for k in variables["params"])
     if "no_se2md" in arg:
         assert "shared_decoder" in variables["params"]
     assert "world_memory" not in variables["params"]
     tx = make_optimizer(c, pdef.trainable(variables))
-    state = create_train_state(pdef, tx, jax.random.key(1), batch, variables=variables)
+    state = create_train_state(pdef, tx, 1, batch, variables=variables)
     step = jit(make_train_step(pdef, tx, stats))
     loss = []
     for _ in range(STEPS):
@@ -137,11 +142,10 @@ def decoder_init():
     pdef = _basis_policy("haar")
     cfg = pdef.cfg
     h_t = jax.random.normal(jax.random.key(3), (BATCH, cfg.num_tokens, cfg.d_model))
-    params = jit(lambda k: pdef.module.init(k, h_t, method=_scale_decoder))(jax.random.key(0))["params"]
+    params = jit(lambda k: pdef.module.init(k, h_t, method=_scale_decoder))(_init_key(0))["params"]
     return h_t, params
 
 
-@pytest.mark.slow  # about 10 s each on the shared 2-core CPU
 @pytest.mark.parametrize("basis", wavelets.WAVELET_BASES)
 def test_basis_trains(basis, data, decoder_init):
     batch, stats = data
