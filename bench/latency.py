@@ -9,7 +9,8 @@ and the ACT baseline (the paper's Table of params and latency), with one and two
 What is timed: one control step, ``act(images, qpos, memory)`` (jitted, inputs already on the
 device, ``block_until_ready``). The World Prior Memory is computed once per rollout, so it is an
 input here (the background encoder never runs per step); ACT has no memory. Each case runs
-``--warmup`` calls after compiling, then ``--repeats`` timed calls; latency is the median (and p90)
+``--warmup`` calls after compiling, then ``--repeats`` timed calls, taken round-robin over the
+models and dtypes so that load from other processes hits them alike; latency is the median (and p90)
 per call at batch 1, throughput is frames/s = batch / median call time at each ``--batches``
 size. Parameters are random (the values do not change the cost); parameter counts come from
 ``jax.eval_shape`` of the full-size model, so they need no compilation.
@@ -30,6 +31,7 @@ import os
 import platform
 import sys
 import time
+from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
@@ -61,6 +63,17 @@ def _cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=os.path.dirname(os.path.abspath(__file__)))
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _machine() -> dict:
@@ -179,62 +192,74 @@ def param_counts(abstract) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
-def time_calls(fn, args, warmup: int, repeats: int, desc: str) -> dict:
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    for _ in range(warmup):
-        jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in tqdm(range(repeats), desc=desc, leave=False):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
-    ms = np.asarray(times) * 1e3
+def _summary(times_s, compile_s: float) -> dict:
+    ms = np.asarray(times_s) * 1e3
     return {
         "compile_s": round(compile_s, 2),
         "median_ms": float(np.median(ms)),
         "p90_ms": float(np.percentile(ms, 90)),
         "min_ms": float(ms.min()),
-        "repeats": repeats,
+        "repeats": int(ms.size),
     }
 
 
+def time_interleaved(cases: list[dict], warmup: int, repeats: int, desc: str) -> None:
+    """Times every case's compiled call ``repeats`` times, round-robin over the cases, so load from
+    other processes (a shared CPU) or clock changes hit all cases alike. Writes ``times`` into each."""
+    for c in cases:
+        for _ in range(warmup):
+            jax.block_until_ready(c["fn"](*c["args"]))
+        c["times"] = []
+    for _ in tqdm(range(repeats), desc=desc, leave=False):
+        for c in cases:
+            t = time.perf_counter()
+            jax.block_until_ready(c["fn"](*c["args"]))
+            c["times"].append(time.perf_counter() - t)
+
+
+def _compile(fn, args) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
 def run(args) -> dict:
-    rows, sizes = [], {}
+    sizes, variables = {}, {}
     for name in args.models:
         model, cfg, init_args, _ = build(name, args.image_size, "float32")
-        sizes[name] = param_counts(abstract_variables(model, init_args))
+        abstract = abstract_variables(model, init_args)
+        sizes[name] = param_counts(abstract)
+        # Parameters are float32 whatever the compute dtype, so the dtypes share them.
+        variables[name] = jax.device_put(random_variables(abstract))
     # ACT as its authors built it: 7 decoder layers, chunk 100, frozen BatchNorm (not trained).
     nominal = ACTConfig(image_size=args.image_size, dec_layers=7, horizon=100, norm="frozen_bn")
     sizes["act_nominal"] = param_counts(abstract_variables(ACT(nominal), _act_init_args(nominal)))
 
-    cases = [(m, d) for m in args.models for d in args.dtypes]
-    for name, dtype in tqdm(cases, desc="models", disable=len(cases) < 2):
-        model, cfg, init_args, act_args = build(name, args.image_size, dtype)
-        variables = jax.device_put(random_variables(abstract_variables(model, init_args)))
+    rows = []
+    for b in [1] + list(args.batches):
+        cases = []
+        for name, dtype in tqdm([(m, d) for m in args.models for d in args.dtypes], desc=f"compile b{b}", leave=False):
+            model, cfg, _, act_args = build(name, args.image_size, dtype)
 
-        def step(v, images, qpos, memory, model=model):
-            return model.apply(v, images, qpos, memory, method="act")
+            def step(v, images, qpos, memory, model=model):
+                return model.apply(v, images, qpos, memory, method="act")
 
-        row = {"model": name, "dtype": dtype, "cameras": cfg.num_cameras, **sizes[name], "batches": {}}
-        lat = time_calls(step, (variables, *act_args(1)), args.warmup, args.repeats, f"{name} {dtype} b1")
-        row["latency_b1"] = lat
-        for b in args.batches:
-            t = time_calls(step, (variables, *act_args(b)), args.warmup, max(2, args.repeats // 4), f"{name} {dtype} b{b}")
-            t["frames_per_s"] = b / (t["median_ms"] / 1e3)
-            row["batches"][str(b)] = t
-        rows.append(row)
-        _print_row(row)
-        del variables
+            call_args = (variables[name], *act_args(b))
+            fn, compile_s = _compile(step, call_args)
+            cases.append({"model": name, "dtype": dtype, "cameras": cfg.num_cameras, "fn": fn, "args": call_args,
+                          "compile_s": compile_s})
+        reps = args.repeats if b == 1 else max(2, args.repeats // 4)
+        time_interleaved(cases, args.warmup, reps, f"time b{b}")
+        for c in cases:
+            t = _summary(c["times"], c["compile_s"])
+            if b == 1:
+                rows.append({"model": c["model"], "dtype": c["dtype"], "cameras": c["cameras"], **sizes[c["model"]],
+                             "latency_b1": t, "batches": {}})
+            else:
+                t["frames_per_s"] = b / (t["median_ms"] / 1e3)
+                next(r for r in rows if (r["model"], r["dtype"]) == (c["model"], c["dtype"]))["batches"][str(b)] = t
+        del cases
     return {"sizes": sizes, "rows": rows}
-
-
-def _print_row(row) -> None:
-    lat = row["latency_b1"]
-    thr = "  ".join(f"b{b}: {t['frames_per_s']:.1f} f/s" for b, t in row["batches"].items())
-    print(f"{row['model']:9s} {row['dtype']:9s} {row['params'] / 1e6:7.2f} M  "
-          f"b1 median {lat['median_ms']:9.2f} ms  p90 {lat['p90_ms']:9.2f} ms  {thr}", flush=True)
 
 
 def _table(result, machine) -> str:
@@ -268,7 +293,8 @@ def main(argv=None) -> dict:
     machine = _machine()
     result = run(args)
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k != "out"}
-    out = {"benchmark": "latency", "machine": machine, "settings": settings, "paper": PAPER, **result}
+    out = {"benchmark": "latency", "machine": machine, "settings": settings, "git_commit": _git_commit(),
+           "paper": PAPER, **result}
     print(_table(result, machine))
     # The paper's target: the one-camera Wavelet Policy at <= 2 ms per frame and faster than ACT.
     for dtype in args.dtypes:
