@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\nData flow (batch 1):")
     for name, desc, shape in s["data_flow"]:
         shape_txt = " | ".join(str(list(x)) for x in shape) if shape and isinstance(shape[0], tuple) else str(list(shape))
-        print(f"  {name:<18} {shape_txt:<36} {desc}")
+        print(f"  {name:<18} {shape_txt:<36}  {desc}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(s, f, indent=1, default=lambda o: list(o))

@@ -151,12 +151,14 @@ def test_per_step_loss_gives_background_encoder_zero_gradient(tiny_cfg, tiny_bat
 
 
 def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, tiny_fns, helpers):
-    model = tiny_fns["model"]
+    # Dropout off for this test: with it, 30 steps on 2 samples stay near the batch mean (dropout
+    # runs in the variant tests). Eval uses the shared deterministic forward (same parameters).
+    model = WaveletPolicy(dataclasses.replace(tiny_cfg, dropout=0.0))
     b = tiny_batch
     params = tiny_variables["params"]
     bg_init = losses.background_params(params)
     # One flat parameter vector for the optimiser: the same AdamW, far fewer ops to compile.
-    tx = optax.flatten(optax.adamw(2e-3, weight_decay=1e-4))
+    tx = optax.flatten(optax.adamw(3e-3, weight_decay=1e-4))
     opt_state = tx.init(params)
 
     def loss_fn(p, key):
@@ -174,7 +176,7 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
         return float(losses.masked_l1(pred, b["actions"], b["is_pad"]))
 
     initial = eval_loss(params)
-    key = helpers.init_key(1)  # dropout masks (unsafe_rbg: cheaper to compile)
+    key = helpers.init_key(1)
     for i in range(30):
         params, opt_state, metrics = step(params, opt_state, jax.random.fold_in(key, i))
         assert np.isfinite(float(metrics["loss"]))
@@ -186,7 +188,7 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
 
 
 # ------------------------------------------------------------------------------------------------
-# Ablations and variants: each builds and runs (host-filled weights, eager forward pass)
+# Ablations and variants: each builds and runs (host-filled weights, training-mode forward pass)
 # ------------------------------------------------------------------------------------------------
 
 
@@ -220,9 +222,16 @@ def test_variants_run(tiny_cfg, helpers, override):
         assert "batch_stats" in variables
     if not cfg.scan_layers:
         assert "layers_0" in params["encoder"] and "layers" not in params["encoder"]
-    memory, actions = helpers.fast_jit(
-        lambda v, bg, i, q: (lambda m: (m, model.apply(v, i, q, m, method="act")))(model.apply(v, bg, method="encode_world"))
-    )(variables, b["background"], b["images"], b["qpos"])
+    # Training mode (dropout on), so each variant's dropout paths run too.
+    @helpers.fast_jit
+    def run(v, bg, i, q, key):
+        rngs = {"dropout": key}
+        memory = model.apply(v, bg, train=True, rngs=rngs, method="encode_world")
+        return memory, model.apply(v, i, q, memory, train=True, rngs=rngs, method="act")
+
+    memory, actions = run(variables, b["background"], b["images"], b["qpos"], helpers.init_key(0))
+    _, actions_other_key = run(variables, b["background"], b["images"], b["qpos"], helpers.init_key(1))
+    assert np.abs(np.asarray(actions - actions_other_key)).max() > 0  # dropout is active
     assert actions.shape == (2, cfg.horizon, cfg.action_dim) and actions.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(actions)))
     assert memory.shape == (2, cfg.memory_tokens if cfg.use_wpm else 0, cfg.d_model)
@@ -239,6 +248,28 @@ def test_bfloat16_compute_keeps_float32_params(tiny_cfg):
     assert out.dtype == jnp.float32  # actions are returned in float32
     inter = state["intermediates"]
     assert inter["X_t"][0].dtype == jnp.bfloat16 and inter["H_t"][0].dtype == jnp.bfloat16
+
+
+def test_remat_grad_and_no_wpm_without_backgrounds_trace(tiny_cfg):
+    images = jax.ShapeDtypeStruct((2, 1, 64, 64, 3), jnp.uint8)
+    qpos = jax.ShapeDtypeStruct((2, 14), jnp.float32)
+    cfg = dataclasses.replace(tiny_cfg, remat=True)
+    model = WaveletPolicy(cfg)
+    v = abstract_variables(cfg)
+
+    def loss(v, i, q):
+        return model.apply(v, i, q, i, train=True, rngs={"dropout": jax.random.key(1)}).sum()
+
+    g = jax.eval_shape(jax.grad(loss), v, images, qpos)
+    assert jax.tree.structure(g) == jax.tree.structure(v)
+    # Without WPM the training forward needs no backgrounds; with WPM it does.
+    cfg = dataclasses.replace(tiny_cfg, use_wpm=False)
+    model = WaveletPolicy(cfg)
+    v = abstract_variables(cfg)
+    assert jax.eval_shape(lambda v, i, q: model.apply(v, i, q), v, images, qpos).shape == (2, 16, 14)
+    model = WaveletPolicy(tiny_cfg)
+    with pytest.raises(ValueError, match="backgrounds is None"):
+        jax.eval_shape(lambda v, i, q: model.apply(v, i, q), abstract_variables(tiny_cfg), images, qpos)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -282,3 +313,25 @@ def test_bad_memory_and_backgrounds_raise(tiny_cfg, abstract_tiny):
         jax.eval_shape(lambda v, i, q: model.apply(v, i, q, None, method="act"), abstract_tiny, img, q)
     with pytest.raises(ValueError, match=r"backgrounds image size 32x64"):
         jax.eval_shape(lambda v, b: model.apply(v, b, method="encode_world"), abstract_tiny, _sds((2, 1, 32, 64, 3)))
+
+
+# ------------------------------------------------------------------------------------------------
+# Summary CLI
+# ------------------------------------------------------------------------------------------------
+
+
+def test_summary_counts_match_real_init(tiny_cfg, tiny_variables, tmp_path, capsys):
+    from wavelet_jax import summary
+
+    s = summary.summarize(tiny_cfg)
+    assert s["total_params"] == count_params(tiny_variables["params"])
+    assert sum(n for name, n in s["modules"] if "/" not in name) == s["total_params"]
+    out = tmp_path / "summary.json"
+    assert summary.main(["--preset", "tiny", "--cameras", "2", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "backbones_1" in printed and "actions" in printed
+    import json
+
+    assert json.loads(out.read_text())["config"]["num_cameras"] == 2
+    with pytest.raises(SystemExit):
+        summary.main(["--set", "horizon=36"])

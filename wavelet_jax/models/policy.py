@@ -338,9 +338,18 @@ class WaveletPolicy(nn.Module):
         self.sow("intermediates", "U0_hat", u0)
         return self.action_head(u0).astype(jnp.float32)
 
-    def __call__(self, images: jax.Array, qpos: jax.Array, backgrounds: jax.Array, train: bool = False) -> jax.Array:
-        """Training / full forward: ``encode_world`` then ``act`` -> actions ``[B, H, D]``."""
-        memory = self.encode_world(backgrounds, train=train)
+    def __call__(self, images: jax.Array, qpos: jax.Array, backgrounds: jax.Array | None = None,
+                 train: bool = False) -> jax.Array:
+        """Training / full forward: ``encode_world`` then ``act`` -> actions ``[B, H, D]``.
+
+        ``backgrounds`` may be None only without WPM.
+        """
+        if backgrounds is None:
+            if self.cfg.use_wpm:
+                raise ValueError("backgrounds is None but the config uses WPM (expected [B, C, H, W, 3] images)")
+            memory = None
+        else:
+            memory = self.encode_world(backgrounds, train=train)
         return self.act(images, qpos, memory, train=train)
 
 
