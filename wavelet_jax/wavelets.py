@@ -33,6 +33,8 @@ __all__ = [
     "wavelet_analysis",
     "wavelet_synthesis",
     "filter_bank",
+    "analysis",
+    "synthesis",
 ]
 
 _SQRT_HALF = 1.0 / math.sqrt(2.0)

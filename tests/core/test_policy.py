@@ -196,8 +196,8 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
     "override",
     [
         {"use_wavelet": False},
-        {"use_se2md": False},
-        {"use_wpm": False},
+        {"use_se2md": False, "wavelet": "coif3"},
+        {"use_wpm": False, "wavelet": "db5"},
         {"wavelet": "sym5", "norm": "frozen_bn"},
         {"wavelet": "bior2.4", "levels": 2, "shared_backbone": True, "num_cameras": 2, "scan_layers": False},
     ],
@@ -313,6 +313,32 @@ def test_bad_memory_and_backgrounds_raise(tiny_cfg, abstract_tiny):
         jax.eval_shape(lambda v, i, q: model.apply(v, i, q, None, method="act"), abstract_tiny, img, q)
     with pytest.raises(ValueError, match=r"backgrounds image size 32x64"):
         jax.eval_shape(lambda v, b: model.apply(v, b, method="encode_world"), abstract_tiny, _sds((2, 1, 32, 64, 3)))
+
+
+def test_with_pretrained_backbones_places_weights(tiny_cfg, helpers):
+    from wavelet_jax.models.efficientnet import EfficientNetB0
+    from wavelet_jax.models.resnet import ResNet18
+
+    cfg = dataclasses.replace(tiny_cfg, norm="frozen_bn", num_cameras=2)
+    model = WaveletPolicy(cfg)
+    b = helpers.make_inputs(cfg, batch=1)
+    variables = helpers.host_variables(model, b["images"], b["qpos"], b["background"], seed=0)
+    x = jnp.zeros((1, 64, 64, 3))
+    resnet = helpers.host_variables(ResNet18(width=cfg.backbone_width, norm="frozen_bn"), x, seed=1)
+    effnet = helpers.host_variables(
+        EfficientNetB0(width_mult=cfg.bg_width_mult, depth_mult=cfg.bg_depth_mult, norm="frozen_bn"), x, seed=2)
+    new = P.with_pretrained_backbones(variables, cfg, resnet18=resnet, efficientnet_b0=effnet)
+    for cam in ("backbones_0", "backbones_1"):
+        for col in ("params", "batch_stats"):
+            for a, r in zip(jax.tree.leaves(new[col][cam]), jax.tree.leaves(resnet[col])):
+                np.testing.assert_array_equal(a, r)
+    bg = new["params"]["world_memory"]["background_encoder"]
+    for a, r in zip(jax.tree.leaves(bg), jax.tree.leaves(effnet["params"])):
+        np.testing.assert_array_equal(a, r)
+    np.testing.assert_array_equal(new["params"]["action_head"]["kernel"], variables["params"]["action_head"]["kernel"])
+    wrong = helpers.host_variables(ResNet18(width=16, norm="frozen_bn"), x)
+    with pytest.raises(ValueError, match=r"(params|batch_stats)/backbones_0"):
+        P.with_pretrained_backbones(variables, cfg, resnet18=wrong)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ from wavelet_jax.models.transformer import (
     sine_encoding_1d,
 )
 
-__all__ = ["PolicyConfig", "WaveletPolicy", "encode_world", "act"]
+__all__ = ["PolicyConfig", "WaveletPolicy", "encode_world", "act", "backbone_paths", "with_pretrained_backbones"]
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 _NORMS = ("group", "frozen_bn")
@@ -361,3 +361,63 @@ def encode_world(model: WaveletPolicy, variables, backgrounds: jax.Array) -> jax
 def act(model: WaveletPolicy, variables, images: jax.Array, qpos: jax.Array, memory: jax.Array | None) -> jax.Array:
     """Functional form of ``model.act`` (inference): -> actions ``[B, H, D]``."""
     return model.apply(variables, images, qpos, memory, method="act")
+
+
+def backbone_paths(cfg: PolicyConfig) -> dict[str, tuple[tuple[str, ...], ...]]:
+    """Where the CNNs sit in the policy's variable collections (``params`` / ``batch_stats``).
+
+    ``{"resnet18": (("backbones_0",), ...) or (("backbone",),), "efficientnet_b0":
+    (("world_memory", "background_encoder"),) or ()}``.
+    """
+    resnets = (("backbone",),) if cfg.shared_backbone else tuple((f"backbones_{i}",) for i in range(cfg.num_cameras))
+    effnets = (("world_memory", "background_encoder"),) if cfg.use_wpm else ()
+    return {"resnet18": resnets, "efficientnet_b0": effnets}
+
+
+def _replace_subtree(tree: Mapping[str, Any], path: tuple[str, ...], new) -> dict:
+    out = dict(tree)
+    if len(path) == 1:
+        out[path[0]] = new
+    else:
+        out[path[0]] = _replace_subtree(tree[path[0]], path[1:], new)
+    return out
+
+
+def _get_subtree(tree: Mapping[str, Any], path: tuple[str, ...]):
+    for key in path:
+        tree = tree[key]
+    return tree
+
+
+def with_pretrained_backbones(variables: Mapping[str, Any], cfg: PolicyConfig, resnet18=None, efficientnet_b0=None) -> dict:
+    """Copy separately loaded CNN variables (e.g. ``weights.load_variables(...)``, ImageNet) into the
+    policy's variables: ``resnet18`` into every camera's trunk, ``efficientnet_b0`` into the
+    background encoder. Every collection of the given variables (``params``, ``batch_stats``) must
+    match the policy's subtree in structure and shapes; a mismatch is a ValueError naming the path.
+    """
+    out = {k: v for k, v in variables.items()}
+    sources = {"resnet18": resnet18, "efficientnet_b0": efficientnet_b0}
+    for arch, paths in backbone_paths(cfg).items():
+        src = sources[arch]
+        if src is None:
+            continue
+        if not paths:
+            raise ValueError(f"with_pretrained_backbones: {arch} weights given but the config has no such network (use_wpm=False)")
+        for collection, sub in src.items():
+            if collection not in out:
+                raise ValueError(f"with_pretrained_backbones: {arch} has collection {collection!r} the policy lacks (norm={cfg.norm!r}?)")
+            for path in paths:
+                where = f"{collection}/{'/'.join(path)}"
+                try:
+                    target = _get_subtree(out[collection], path)
+                except KeyError:
+                    raise ValueError(f"with_pretrained_backbones: the policy has no {where}") from None
+                tgt_shapes = jax.tree.map(lambda x: tuple(x.shape), target)
+                src_shapes = jax.tree.map(lambda x: tuple(x.shape), sub)
+                if tgt_shapes != src_shapes:
+                    raise ValueError(
+                        f"with_pretrained_backbones: {arch} {collection} do not match the policy's {where} "
+                        f"(width / norm / multipliers differ from the config?)"
+                    )
+                out[collection] = _replace_subtree(out[collection], path, jax.tree.map(jnp.asarray, sub))
+    return out
