@@ -1,13 +1,14 @@
-"""Shared model configuration (ml_collections) for every task config.
+"""Shared configuration (ml_collections): the model presets and the run config of every task.
 
 ``model_config()`` is the paper's Wavelet Policy (Table "Key hyperparameters"; where the paper is
-silent, the authors' public release or our choice, noted per field). ``tiny_model_config()`` is a
-preset with small images and narrow networks for tests and smoke runs. The keys are exactly the
-fields of ``wavelet_jax.models.policy.PolicyConfig``; build one with
-``PolicyConfig.from_dict(config.model)``.
+silent, the authors' public release or our choice, noted per field); ``tiny_model_config()`` a
+preset with small images and narrow networks for tests and smoke runs; ``act_model_config()`` the
+ACT baseline. Model keys are exactly the fields of ``PolicyConfig`` / ``ACTConfig``.
 
-Task configs do ``from configs import common`` and ``config.model = common.model_config()``, then
-override e.g. ``config.model.num_cameras``.
+``get_config(task, arg)`` is the run config that every ``configs/<task>.py`` returns: the paper's
+training setting, changed by variants in ``arg`` (``smoke``, ``cpu``, ``act``, ``no_wavelet``,
+``no_se2md``, ``no_wpm``, ``finetune``) and ``key=value`` pairs. Image size, camera list and
+horizon live once at the top level of a run config (they also size the data and the env).
 """
 
 from __future__ import annotations
@@ -83,3 +84,273 @@ def tiny_model_config() -> ml_collections.ConfigDict:
     c.enc_layers = 1
     c.dec_layers = 1
     return c
+
+
+# --------------------------------------------------------------------------------------------------
+# Run configs (one per task file; ``get_config(task, arg)`` is what every configs/<task>.py calls)
+# --------------------------------------------------------------------------------------------------
+
+# Episode lengths are the env's; the data directory is derived from the task, image size and
+# cameras unless set, so variants never overwrite each other's demonstrations.
+VARIANTS = ("act", "smoke", "cpu", "no_wavelet", "no_se2md", "no_wpm", "finetune")
+# Variants apply in phases, whatever their order in the argument: the policy (act), then the size
+# (smoke, cpu; they pick the preset of the chosen policy), then the ablations, then key=value pairs
+# in the order given. So "smoke,act", "act,smoke" and "no_wpm,smoke" all mean what they say.
+_PHASES = {"act": 0, "smoke": 1, "cpu": 1, "no_wavelet": 2, "no_se2md": 2, "no_wpm": 2, "finetune": 3}
+
+
+def act_model_config() -> ml_collections.ConfigDict:
+    """The ACT baseline (architecture reference, "ACT baseline facts"); keys = ``ACTConfig`` fields.
+
+    One camera, H = 40, shared ResNet18: 51.59 M parameters. ACT's nominal 7-layer decoder with
+    H = 100 (``dec_layers=7``, ``horizon=100``) has ACT's 83.92 M (less its unused is_pad head).
+    """
+    c = ml_collections.ConfigDict()
+    c.image_size = (480, 640)
+    c.num_cameras = 1
+    c.qpos_dim = 14
+    c.action_dim = 14
+    c.horizon = 40  # the paper's comparison; ACT's own chunk is 100
+    c.backbone_width = 64  # ResNet18
+    c.shared_backbone = True  # ACT runs one trunk over every camera
+    c.norm = "group"  # as our Wavelet Policy from scratch; frozen_bn + pretrained.resnet18 = ACT's
+    c.d_model = 512
+    c.num_heads = 8
+    c.ff_dim = 3200
+    c.enc_layers = 4
+    c.dec_layers = 1  # ACT builds 7 but uses only the first layer's output
+    c.cvae_layers = 4
+    c.latent_dim = 32
+    c.dropout = 0.1
+    c.dtype = "float32"
+    c.remat = False
+    return c
+
+
+def tiny_act_model_config() -> ml_collections.ConfigDict:
+    """Tiny ACT for tests and smoke runs: 64x64, d = 32, one layer everywhere, 8-D latent."""
+    c = act_model_config()
+    c.image_size = (64, 64)
+    c.horizon = 16
+    c.backbone_width = 8
+    c.d_model = 32
+    c.num_heads = 4
+    c.ff_dim = 64
+    c.enc_layers = 1
+    c.dec_layers = 1
+    c.cvae_layers = 1
+    c.latent_dim = 8
+    return c
+
+
+def _top_level_removed(m: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    for k in ("image_size", "num_cameras", "horizon"):  # set once, at the top level of a run config
+        del m[k]
+    return m
+
+
+def run_config(task: str) -> ml_collections.ConfigDict:
+    """The paper's setting for ``task`` (Table "Key hyperparameters"; 100 demonstrations)."""
+    c = ml_collections.ConfigDict()
+    c.task = task
+    c.policy = "wavelet"  # wavelet | act
+    c.seed = 0  # seeds are seed, seed + 1, ..., seed + num_seeds - 1
+    c.num_seeds = 1  # seed-parallel: one process, vmapped over parameters, optimizer, PRNG, data
+    c.cameras = ("top",)  # the paper's single camera
+    c.image_size = (480, 640)  # (H, W) RGB
+    c.horizon = 40  # H
+    m = model_config()
+    for k in ("image_size", "num_cameras", "horizon"):  # set once, at the top level
+        del m[k]
+    c.model = m
+    c.batch_size = 32
+    c.num_steps = 100_000
+    c.optim = ml_collections.ConfigDict(
+        dict(lr=1e-4, weight_decay=1e-4, b1=0.9, b2=0.999, eps=1e-8, warmup_steps=0, schedule="constant",
+             final_lr_ratio=0.0, grad_clip=0.0)
+    )
+    c.loss = ml_collections.ConfigDict(dict(wpa_weight=0.01, rho_l=0.05, rho_u=0.20, kl_weight=10.0))
+    c.data = ml_collections.ConfigDict(
+        dict(
+            dir="",  # "" -> data/<task>_<H>x<W>_<cameras>
+            episodes=100,  # demonstrations recorded (and used); validation split taken from them
+            val_fraction=0.1,
+            split_seed=0,
+            record_seed=0,
+            record_batch=25,  # episodes simulated at once while recording
+            record_if_missing=True,
+            loader="grain",  # grain (host workers) | device (sample from accelerator memory)
+            num_workers=2,
+        )
+    )
+    c.env = ml_collections.ConfigDict(dict(table_color="default", bg_occlusion=(0.0, 0.0)))
+    c.log_every = 100
+    c.val_every = 2_000
+    c.val_batches = 20  # 0 = the whole validation split
+    c.checkpoint_every = 2_000
+    c.keep_checkpoints = 3
+    c.eval = ml_collections.ConfigDict(
+        dict(every=0, episodes=50, batch_size=50, execution="ensemble", ensemble_k=0.01, chunk_steps=10, seed=10_000)
+    )
+    c.pretrained = ml_collections.ConfigDict(dict(resnet18="", efficientnet_b0=""))
+    c.sharding = "auto"  # auto | seeds | data
+    c.distributed = ml_collections.ConfigDict(
+        dict(enabled=False, coordinator_address="", num_processes=-1, process_id=-1)
+    )
+    c.progress = True
+    c.debug_nan_at_step = -1  # fault injection for tests: poison the loss at this step
+    return c
+
+
+def _apply_smoke(c: ml_collections.ConfigDict) -> None:
+    """Tiny model, 64x64, a few hundred steps: minutes on a CPU, demonstrations included."""
+    tiny = tiny_act_model_config() if c.policy == "act" else tiny_model_config()
+    c.model = _top_level_removed(tiny)
+    c.image_size = (64, 64)
+    c.horizon = 16
+    c.batch_size = 8
+    c.num_steps = 300
+    c.optim.lr = 3e-4
+    c.data.episodes = 10
+    c.data.val_fraction = 0.2
+    c.data.record_batch = 10
+    c.data.num_workers = 0
+    c.log_every = 20
+    c.val_every = 100
+    c.val_batches = 4
+    c.checkpoint_every = 100
+    c.eval.episodes = 4
+    c.eval.batch_size = 4
+
+
+def _apply_cpu(c: ml_collections.ConfigDict) -> None:
+    """Sized for a 2-core CPU (about an hour) while still learning the task: 96x128, narrow CNNs."""
+    c.image_size = (96, 128)
+    if c.policy == "act":
+        # d = 512 with ff 3200 costs seconds per step here; a quarter-width ACT trains in about an hour.
+        c.model.backbone_width = 16
+        c.model.d_model = 256
+        c.model.ff_dim = 1024
+        c.batch_size = 16
+        c.num_steps = 6_000
+        c.optim.lr = 1e-4
+        c.data.episodes = 50
+        c.data.record_batch = 25
+        c.log_every = 50
+        c.val_every = 500
+        c.checkpoint_every = 500
+        return
+    c.model.backbone_width = 16
+    c.model.bg_width_mult = 0.5
+    c.model.bg_depth_mult = 0.5
+    c.model.ff_dim = 512
+    c.model.token_dim = 128
+    c.batch_size = 16
+    c.num_steps = 6_000
+    c.optim.lr = 2e-4
+    c.data.episodes = 50
+    c.data.record_batch = 25
+    c.log_every = 50
+    c.val_every = 500
+    c.checkpoint_every = 500
+
+
+def _set_path(c: ml_collections.ConfigDict, dotted: str, raw: str) -> None:
+    import ast
+
+    node = c
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        if p not in node:
+            raise KeyError(f"config override {dotted}={raw}: no field {p!r}")
+        node = node[p]
+    if parts[-1] not in node:
+        raise KeyError(f"config override {dotted}={raw}: no field {parts[-1]!r} (known: {sorted(node.keys())})")
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw  # a bare string
+    old = node[parts[-1]]
+    if isinstance(old, tuple) and isinstance(value, list):
+        value = tuple(value)
+    if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    node[parts[-1]] = value
+
+
+def get_config(task: str, arg: str | None = None) -> ml_collections.ConfigDict:
+    """``arg``: comma-separated variants and key=value pairs, e.g.
+    "smoke,num_seeds=2,model.dec_layers=2" (tuples as "image_size=(240,320)").
+
+    Variants: ``act`` (the ACT baseline), ``smoke`` / ``cpu`` (sizes), ``no_wavelet``,
+    ``no_se2md``, ``no_wpm`` (the paper's ablations), ``finetune``; the wavelet-basis study is
+    ``model.wavelet=sym5`` etc. They apply in phases (see ``_PHASES``), key=value pairs last.
+    """
+    c = run_config(task)
+    items = _split_arg(arg)
+    for item in items:
+        if "=" not in item and item not in _PHASES:
+            raise ValueError(f"unknown config variant {item!r}; known: {VARIANTS} or key=value")
+    ordered = sorted(items, key=lambda i: _PHASES.get(i, len(VARIANTS)))  # stable: k=v keep their order
+    for item in ordered:
+        if "=" in item:
+            k, v = item.split("=", 1)
+            _set_path(c, k.strip(), v.strip())
+        elif item == "act":
+            _apply_act(c)
+        elif item == "smoke":
+            _apply_smoke(c)
+        elif item == "cpu":
+            _apply_cpu(c)
+        elif item in _ABLATIONS:
+            _apply_ablation(c, item)
+        elif item == "finetune":
+            _apply_finetune(c)
+    return c
+
+
+def _apply_act(c: ml_collections.ConfigDict) -> None:
+    """The ACT baseline trained and evaluated by the same commands: L1 + 10 KL, AdamW lr 1e-5
+    (backbone too), weight decay 1e-4, batch 8, temporal ensembling with k = 0.01."""
+    c.policy = "act"
+    c.model = _top_level_removed(act_model_config())
+    c.batch_size = 8
+    c.optim.lr = 1e-5
+    c.optim.weight_decay = 1e-4
+    c.loss.kl_weight = 10.0
+    c.eval.execution = "ensemble"
+    c.eval.ensemble_k = 0.01
+
+
+# The paper's ablations of the Wavelet Policy: the PolicyConfig switch each one turns off.
+_ABLATIONS = {"no_wavelet": "use_wavelet", "no_se2md": "use_se2md", "no_wpm": "use_wpm"}
+
+
+def _apply_ablation(c: ml_collections.ConfigDict, name: str) -> None:
+    if c.policy != "wavelet":
+        raise ValueError(f"config variant {name!r} ablates the Wavelet Policy; it does not apply to policy {c.policy!r}")
+    c.model[_ABLATIONS[name]] = False
+
+
+def _apply_finetune(c: ml_collections.ConfigDict) -> None:
+    c.finetune = ml_collections.ConfigDict(dict(from_workdir="runs/transfer_cube", checkpoint="best"))
+    c.num_steps = 20_000
+
+
+def _split_arg(arg: str | None) -> list[str]:
+    """Splits on commas outside brackets ("image_size=(240,320),smoke" -> two items)."""
+    if not arg:
+        return []
+    items, depth, cur = [], 0, ""
+    for ch in arg:
+        if ch in "([":
+            depth += 1
+        elif ch in ")]":
+            depth -= 1
+        if ch == "," and depth == 0:
+            items.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    items.append(cur)
+    return [i.strip() for i in items if i.strip()]
