@@ -61,7 +61,9 @@ def make_optimizer(config: ml_collections.ConfigDict, trainable) -> optax.Gradie
     if o.get("grad_clip", 0.0) and o.grad_clip > 0:
         tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
     labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable)
-    return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+    # optax.flatten runs the update on one concatenated vector: the same arithmetic per element,
+    # far fewer kernels to compile (one per transformation instead of one per parameter leaf).
+    return optax.multi_transform({"train": optax.flatten(tx), "frozen": optax.set_to_zero()}, labels)
 
 
 def create_train_state(
