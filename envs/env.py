@@ -1,0 +1,464 @@
+"""Batched functional environment API (MuJoCo Playground style) for the four bimanual tasks.
+
+    env = envs.make("insertion", image_size=(240, 320), cameras=("top",))
+    state = jax.jit(env.reset)(key)                 # pure; jax.vmap(env.reset)(keys) for a batch
+    state = jax.jit(env.step)(state, action)        # action float32 [14]
+
+`EnvState` holds the MJX data, observations (qpos [14], images and backgrounds per camera), ACT's 0-4
+reward, the done flag, metrics (cumulative stage flags in the order of `env.stage_names`) and info
+(step counter, table colour, task counters, spawn, object disturbance flags).
+
+Physics runs `n_substeps` MJX steps per control step in a `lax.scan` (20 Hz control over 5 ms physics
+steps by default). As after `mujoco.mj_step`, the position-dependent fields of `state.data` (xpos,
+geom_xpos, contacts, cameras) describe the start of the last substep, one physics step behind qpos;
+stage flags and images both read those fields, so they agree with each other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs import scene
+from envs import tasks as tasks_lib
+from envs.tasks import base as task_base
+
+ACTION_SIZE = 14
+
+
+@flax.struct.dataclass
+class EnvState:
+    """State of one environment (add a leading batch axis with jax.vmap).
+
+    data: mjx.Data; obs: {"qpos": f32 [14], "images": {cam: u8 [H, W, 3]}, "background": {cam: u8
+    [H, W, 3]}}; reward: f32 [] (ACT's 0-4 reward of this step); done: bool []; metrics: {"stages":
+    bool [3], "conditions": bool [3] (this step's, before latching), "reward": f32 [], "max_reward":
+    f32 [], "success": bool []}; info: {"step": i32 [], "table_rgba": f32 [4], "spawn": f32 [n_obj, 3],
+    "disturbed": bool [n_obj] (touched by a pad or another object so far), "task": task counters}.
+    """
+
+    data: mjx.Data
+    obs: dict
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvIds:
+    """Handy model indices (numpy int arrays / ints) for scripted policies, replay and tests.
+
+    arm_qpos: [2, 6] qpos addresses of each arm's joints (left, right); arm_dof: [2, 6] dof addresses;
+    finger_qpos: [2, 2] qpos addresses of (left finger, right finger) per arm; object_qpos: {obj: first
+    qpos address of its free joint (pos 3 + quat 4)}; object_body: {obj: body id}; object_geoms: {obj:
+    [geom ids]}; pad_geoms: {arm: [left pad, right pad] geom ids}; table_geoms: [geom ids recoloured by
+    the table colour]; gripper_site / pinch_site: {arm: site id} (gripper frame origin, pad centre);
+    cameras: {name: camera id}.
+    """
+
+    arm_qpos: np.ndarray
+    arm_dof: np.ndarray
+    finger_qpos: np.ndarray
+    object_qpos: dict
+    object_body: dict
+    object_geoms: dict
+    pad_geoms: dict
+    table_geoms: np.ndarray
+    gripper_site: dict
+    pinch_site: dict
+    cameras: dict
+
+
+def _id(model, objtype, name: str) -> int:
+    i = mujoco.mj_name2id(model, objtype, name)
+    if i < 0:
+        raise ValueError(f"{objtype.name} {name!r} not found in model {model.names[:40]!r}")
+    return i
+
+
+def _build_ids(model: mujoco.MjModel, task: task_base.Task) -> EnvIds:
+    J, G, B, S = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE
+    arm_j = np.array([[_id(model, J, f"{a}/{j}") for j in scene.ARM_JOINTS] for a in scene.ARMS])
+    fing_j = np.array([[_id(model, J, f"{a}/{f}_finger") for f in ("left", "right")] for a in scene.ARMS])
+    obj_body = {o.name: _id(model, B, o.name) for o in task.objects}
+    obj_geoms = {
+        name: np.flatnonzero(model.geom_bodyid == b).astype(np.int32) for name, b in obj_body.items()
+    }
+    return EnvIds(
+        arm_qpos=model.jnt_qposadr[arm_j],
+        arm_dof=model.jnt_dofadr[arm_j],
+        finger_qpos=model.jnt_qposadr[fing_j],
+        object_qpos={o.name: int(model.jnt_qposadr[_id(model, J, o.name)]) for o in task.objects},
+        object_body=obj_body,
+        object_geoms=obj_geoms,
+        pad_geoms={a: np.array([_id(model, G, f"{a}/{f}_pad") for f in ("left", "right")]) for a in scene.ARMS},
+        table_geoms=np.array([_id(model, G, "table"), _id(model, G, "table_frame")]),
+        gripper_site={a: _id(model, S, f"{a}/gripper") for a in scene.ARMS},
+        pinch_site={a: _id(model, S, f"{a}/pinch") for a in scene.ARMS},
+        cameras={model.camera(i).name: i for i in range(model.ncam)},
+    )
+
+
+def _check_pair(value, name: str, kind=float) -> tuple:
+    try:
+        a, b = value
+        return kind(a), kind(b)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair, got {value!r}") from None
+
+
+class Env:
+    """One task's environment. Build with `envs.make(task, **overrides)`; all methods are pure.
+
+    Args:
+      task: one of envs.TASKS.
+      control_hz: control rate (the paper's 20 Hz); 1 / control_hz must be a multiple of the physics
+        timestep.
+      episode_length: control steps per episode (default: the task's duration at control_hz: 160 for
+        transfer_cube and insertion (ACT's 8 s), 240 for transfer_plus and stack_two_blocks (12 s)).
+      image_size: (H, W) of rendered images.
+      cameras: camera names rendered into obs["images"] / obs["background"] (see scene.CAMERAS).
+      render: False (or cameras=()) skips rendering: obs["images"] and obs["background"] are {}.
+      table_color: a name in scene.TABLE_COLORS, or a tuple of names sampled uniformly per episode.
+      bg_occlusion: None or (lo, hi): a square of random area fraction in [lo, hi] at a random place
+        blacks out part of each background image (not the live images).
+      physics: scene.Physics; further keyword arguments override its fields (timestep=0.004, ...).
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        control_hz: float = 20.0,
+        episode_length: int | None = None,
+        image_size: Sequence[int] = (480, 640),
+        cameras: Sequence[str] = ("top",),
+        render: bool = True,
+        table_color: str | Sequence[str] = "default",
+        bg_occlusion: Sequence[float] | None = None,
+        physics: scene.Physics | None = None,
+        **physics_overrides,
+    ):
+        self.task = tasks_lib.get_task(task)
+        self.task_name = task
+        unknown = set(physics_overrides) - {f.name for f in dataclasses.fields(scene.Physics)}
+        if unknown:
+            raise TypeError(f"envs.make({task!r}): unknown override(s) {sorted(unknown)}")
+        self.physics = dataclasses.replace(physics or scene.Physics(), **physics_overrides)
+        self.mj_model = scene.build_model(task, self.physics)
+        self.mjx_model = mjx.put_model(self.mj_model)
+
+        if control_hz <= 0:
+            raise ValueError(f"control_hz must be positive, got {control_hz}")
+        ratio = 1.0 / (control_hz * self.physics.timestep)
+        self.n_substeps = int(round(ratio))
+        if self.n_substeps < 1 or abs(ratio - self.n_substeps) > 1e-6:
+            raise ValueError(
+                f"control period 1/{control_hz} s is not a multiple of the physics timestep "
+                f"{self.physics.timestep} s"
+            )
+        self.control_dt = self.n_substeps * self.physics.timestep
+        if episode_length is None:
+            episode_length = int(round(self.task.episode_seconds / self.control_dt))
+        if int(episode_length) < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        self.episode_length = int(episode_length)
+        self.stage_names = self.task.stage_names
+        self.object_names = self.task.object_names
+
+        self.image_size = _check_pair(image_size, "image_size", int)
+        if min(self.image_size) < 1:
+            raise ValueError(f"image_size must be positive, got {image_size}")
+        cameras = tuple(cameras)
+        for c in cameras:
+            if c not in scene.CAMERAS:
+                raise ValueError(f"unknown camera {c!r}; expected some of {scene.CAMERAS}")
+        self.render_enabled = bool(render) and len(cameras) > 0
+        self.camera_names = cameras if self.render_enabled else ()
+
+        names = (table_color,) if isinstance(table_color, str) else tuple(table_color)
+        if not names:
+            raise ValueError("table_color: empty tuple of colour names")
+        self.table_colors = names
+        self._table_rgba = jnp.asarray(np.stack([scene.table_rgba(n) for n in names]))
+
+        if bg_occlusion is not None:
+            lo, hi = _check_pair(bg_occlusion, "bg_occlusion")
+            if not 0.0 <= lo <= hi <= 1.0:
+                raise ValueError(f"bg_occlusion area fractions must satisfy 0 <= lo <= hi <= 1, got {bg_occlusion}")
+            bg_occlusion = (lo, hi)
+        self.bg_occlusion = bg_occlusion
+
+        self.ids = _build_ids(self.mj_model, self.task)
+        self.contact_groups = task_base.ContactGroups.build(self.mj_model, self.task.contact_groups())
+
+        # Static arrays for actions and qpos assembly.
+        self._joint_lo = np.tile(scene.ARM_JOINT_RANGES[:, 0], 2).astype(np.float32)
+        self._joint_hi = np.tile(scene.ARM_JOINT_RANGES[:, 1], 2).astype(np.float32)
+        self._object_mask = np.zeros(self.mj_model.ngeom, dtype=bool)
+        for g in self.ids.object_geoms.values():
+            self._object_mask[g] = True
+        self._object_of_geom = np.full(self.mj_model.ngeom, -1, dtype=np.int32)
+        for i, name in enumerate(self.object_names):
+            self._object_of_geom[self.ids.object_geoms[name]] = i
+        self._table_geom_mask = np.zeros(self.mj_model.ngeom, dtype=bool)
+        self._table_geom_mask[self.ids.table_geoms] = True
+        self._geom_rgba = np.asarray(self.mj_model.geom_rgba, dtype=np.float32)
+        self._data0 = mjx.make_data(self.mjx_model)
+
+        self._renderer = None
+        if self.render_enabled:
+            try:
+                from envs import render as render_lib  # the ray caster (envs/render.py)
+
+                renderer_cls = render_lib.Renderer
+            except (ImportError, AttributeError) as e:
+                raise RuntimeError(
+                    "rendering needs envs.render.Renderer, which is not available in this checkout; pass "
+                    "render=False (or cameras=()) for physics-only use"
+                ) from e
+            self._renderer = renderer_cls(self.mj_model, self.camera_names, *self.image_size)
+
+    # --------------------------------------------------------------------------------------------
+    # Actions and joint-space helpers.
+
+    @property
+    def action_size(self) -> int:
+        return ACTION_SIZE
+
+    @property
+    def action_low(self) -> np.ndarray:
+        """f32 [14]: lower action bounds (joint range minima, gripper 0)."""
+        lo = self._joint_lo.reshape(2, 6)
+        return np.concatenate([lo, np.zeros((2, 1), np.float32)], axis=1).reshape(-1)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        """f32 [14]: upper action bounds (joint range maxima, gripper 1)."""
+        hi = self._joint_hi.reshape(2, 6)
+        return np.concatenate([hi, np.ones((2, 1), np.float32)], axis=1).reshape(-1)
+
+    def start_action(self) -> jax.Array:
+        """Action f32 [14] holding the start pose (ACT's start joints, fingers at 0.024)."""
+        g = scene.gripper_normalize(scene.START_FINGER)
+        arm = np.r_[scene.START_ARM_QPOS, g]
+        return jnp.asarray(np.r_[arm, arm], dtype=jnp.float32)
+
+    def ctrl_from_action(self, action: jax.Array) -> jax.Array:
+        """Actuator controls [16] from an action [14] (clipped to the joint ranges and [0, 1] gripper).
+
+        Per arm: 6 joint targets, then finger targets (+x, -x) with x = CLOSE + g (OPEN - CLOSE).
+        """
+        action = jnp.asarray(action, dtype=jnp.float32)
+        if action.shape != (ACTION_SIZE,):
+            raise ValueError(f"action has shape {action.shape}; expected ({ACTION_SIZE},) (vmap for batches)")
+        a = action.reshape(2, 7)
+        joints = jnp.clip(a[:, :6], self._joint_lo.reshape(2, 6), self._joint_hi.reshape(2, 6))
+        x = scene.gripper_unnormalize(jnp.clip(a[:, 6], 0.0, 1.0))
+        return jnp.concatenate([joints, x[:, None], -x[:, None]], axis=1).reshape(-1)
+
+    def qpos_obs(self, qpos: jax.Array) -> jax.Array:
+        """Observation qpos f32 [14] from the full qpos [nq]: per arm 6 joints + normalised gripper."""
+        joints = qpos[self.ids.arm_qpos]  # [2, 6]
+        g = scene.gripper_normalize(qpos[self.ids.finger_qpos[:, 0]])  # [2]
+        return jnp.concatenate([joints, g[:, None]], axis=1).reshape(-1).astype(jnp.float32)
+
+    def make_qpos(self, arms: jax.Array | None = None, objects: jax.Array | None = None) -> jax.Array:
+        """Full qpos [nq] from arm qpos [14] (6 joints + normalised gripper per arm; default: start
+        pose) and object poses [n_obj, 3] (positions, identity orientation) or [n_obj, 7] (pos + quat
+        w,x,y,z) in the order of env.object_names (default: the model's reference poses)."""
+        qpos = jnp.asarray(self.mj_model.qpos0, dtype=jnp.float32)
+        arms = self.start_action() if arms is None else jnp.asarray(arms, dtype=jnp.float32)
+        if arms.shape != (ACTION_SIZE,):
+            raise ValueError(f"make_qpos: arms has shape {arms.shape}; expected ({ACTION_SIZE},)")
+        a = arms.reshape(2, 7)
+        x = scene.gripper_unnormalize(a[:, 6])
+        qpos = qpos.at[self.ids.arm_qpos.reshape(-1)].set(a[:, :6].reshape(-1))
+        qpos = qpos.at[self.ids.finger_qpos[:, 0]].set(x).at[self.ids.finger_qpos[:, 1]].set(-x)
+        if objects is not None:
+            objects = jnp.asarray(objects, dtype=jnp.float32)
+            n = len(self.object_names)
+            if objects.shape not in ((n, 3), (n, 7)):
+                raise ValueError(f"make_qpos: objects has shape {objects.shape}; expected ({n}, 3) or ({n}, 7)")
+            if objects.shape[1] == 3:
+                objects = jnp.concatenate([objects, jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1))], axis=1)
+            for i, name in enumerate(self.object_names):
+                adr = self.ids.object_qpos[name]
+                qpos = qpos.at[adr : adr + 7].set(objects[i])
+        return qpos
+
+    def object_poses(self, data: mjx.Data) -> jax.Array:
+        """Object poses [n_obj, 7] (pos, quat w,x,y,z) from data.qpos."""
+        return jnp.stack([data.qpos[a : a + 7] for a in self.ids.object_qpos.values()])
+
+    # --------------------------------------------------------------------------------------------
+    # Reset / step.
+
+    def reset(self, key: jax.Array) -> EnvState:
+        """A new episode: objects spawned from `key`, arms at the start pose, table colour sampled."""
+        k_spawn, k_rest = jax.random.split(key)
+        spawn = self.task.spawn(k_spawn)
+        return self.reset_to(k_rest, self.make_qpos(objects=spawn))
+
+    def reset_to(
+        self,
+        key: jax.Array,
+        qpos: jax.Array,
+        qvel: jax.Array | None = None,
+        action: jax.Array | None = None,
+    ) -> EnvState:
+        """A new episode from a given full state (replay, hand-placed tests).
+
+        Args:
+          key: PRNG key for the table colour and background occlusion.
+          qpos: full qpos [nq] (see make_qpos); qvel: [nv] (default 0).
+          action: the initial actuator command [14] (default: hold the arms' pose in qpos).
+        """
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        qpos = jnp.asarray(qpos, dtype=jnp.float32)
+        if qpos.shape != (nq,):
+            raise ValueError(f"reset_to: qpos has shape {qpos.shape}; expected ({nq},)")
+        qvel = jnp.zeros(nv, jnp.float32) if qvel is None else jnp.asarray(qvel, dtype=jnp.float32)
+        if qvel.shape != (nv,):
+            raise ValueError(f"reset_to: qvel has shape {qvel.shape}; expected ({nv},)")
+        action = self.qpos_obs(qpos) if action is None else action
+        data = self._data0.replace(qpos=qpos, qvel=qvel, ctrl=self.ctrl_from_action(action))
+        # Positions, frames and cameras for the first images; contacts for the stage query. The first
+        # step recomputes everything from qpos anyway.
+        data = mjx.kinematics(self.mjx_model, data)
+        data = mjx.com_pos(self.mjx_model, data)
+        data = mjx.camlight(self.mjx_model, data)
+        data = mjx.collision(self.mjx_model, data)
+
+        k_color, k_occ = jax.random.split(key)
+        color = jax.random.randint(k_color, (), 0, len(self.table_colors))
+        table_rgba = self._table_rgba[color]
+        n_obj = len(self.object_names)
+        obs = {"qpos": self.qpos_obs(data.qpos), "images": {}, "background": {}}
+        if self.render_enabled:
+            obs["images"] = self._render(data, table_rgba, hide_objects=False)
+            background = self._render(data, table_rgba, hide_objects=True)
+            if self.bg_occlusion is not None:
+                background = self._occlude(k_occ, background)
+            obs["background"] = background
+        zero = jnp.float32(0.0)
+        metrics = {
+            "stages": jnp.zeros(3, bool),
+            "conditions": jnp.zeros(3, bool),
+            "reward": zero,
+            "max_reward": zero,
+            "success": jnp.array(False),
+        }
+        info = {
+            "step": jnp.int32(0),
+            "table_rgba": table_rgba,
+            "spawn": self.object_poses(data)[:, :3],
+            "disturbed": jnp.zeros(n_obj, bool),
+            "task": self.task.init_carry(),
+        }
+        return EnvState(data=data, obs=obs, reward=zero, done=jnp.array(False), metrics=metrics, info=info)
+
+    def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        """Apply `action` [14] and advance the physics by one control period (n_substeps MJX steps)."""
+        data = data.replace(ctrl=self.ctrl_from_action(action))
+
+        def substep(d, _):
+            return mjx.step(self.mjx_model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
+        return data
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        """One control step: physics, observations, stage flags, reward, done."""
+        data = self.physics_step(state.data, action)
+        touch = self.touch_matrix(data)
+        query = self._query(data, touch)
+        conditions, reward_i, carry = self.task.evaluate(query, state.info["task"], self.control_dt)
+        stages = task_base.latch_stages(state.metrics["stages"], conditions)
+        reward = reward_i.astype(jnp.float32)
+
+        disturbed = state.info["disturbed"] | self._disturbed_now(data)
+
+        step = state.info["step"] + 1
+        qpos_obs = self.qpos_obs(data.qpos)
+        finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
+        done = (step >= self.episode_length) | ~finite
+
+        obs = dict(state.obs, qpos=qpos_obs)
+        if self.render_enabled:
+            obs["images"] = self._render(data, state.info["table_rgba"], hide_objects=False)
+        metrics = {
+            "stages": stages,
+            "conditions": conditions,
+            "reward": reward,
+            "max_reward": jnp.maximum(state.metrics["max_reward"], reward),
+            "success": stages[-1],
+        }
+        info = dict(state.info, step=step, disturbed=disturbed, task=carry)
+        return EnvState(data=data, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+    # --------------------------------------------------------------------------------------------
+    # Contacts and rendering.
+
+    def touch_matrix(self, data: mjx.Data) -> jax.Array:
+        """bool [G+1, G+1]: which contact groups (env.contact_groups.names, + "none") touch."""
+        c = data._impl.contact
+        return self.contact_groups.touch_matrix(c.geom1, c.geom2, c.dist)
+
+    def _disturbed_now(self, data: mjx.Data) -> jax.Array:
+        """bool [n_obj]: each object has a contact with anything but the table this step."""
+        c = data._impl.contact
+        active = c.dist < task_base.TOUCH_TOLERANCE
+        obj = jnp.asarray(self._object_of_geom)
+        table = jnp.asarray(self._table_geom_mask)
+        o1, o2 = obj[c.geom1], obj[c.geom2]
+        n = len(self.object_names)
+        hit = jnp.zeros(n + 1, bool)  # index n collects "not an object"
+        hit = hit.at[jnp.where(o1 < 0, n, o1)].max(active & ~table[c.geom2])
+        hit = hit.at[jnp.where(o2 < 0, n, o2)].max(active & ~table[c.geom1])
+        return hit[:n]
+
+    def _query(self, data: mjx.Data, touch: jax.Array) -> task_base.Query:
+        pos = {n: data.xpos[b] for n, b in self.ids.object_body.items()}
+        mat = {n: data.xmat[b] for n, b in self.ids.object_body.items()}
+        return task_base.Query(self.contact_groups, touch, pos, mat)
+
+    def geom_rgba(self, table_rgba: jax.Array) -> jax.Array:
+        """Model geom colours [ngeom, 4] with the table geoms recoloured."""
+        return jnp.asarray(self._geom_rgba).at[self.ids.table_geoms].set(table_rgba)
+
+    def _render(self, data: mjx.Data, table_rgba: jax.Array, hide_objects: bool) -> dict:
+        hidden = jnp.asarray(self._object_mask) if hide_objects else None
+        rgb, _ = self._renderer.render(data, geom_rgba=self.geom_rgba(table_rgba), hidden=hidden)
+        return {c: rgb[i] for i, c in enumerate(self.camera_names)}
+
+    def _occlude(self, key: jax.Array, images: dict) -> dict:
+        """Black out a random square (area fraction ~ U[lo, hi]) of each image (u8 [H, W, 3])."""
+        h, w = self.image_size
+        lo, hi = self.bg_occlusion
+        out = {}
+        for k, (cam, img) in zip(jax.random.split(key, len(images)), images.items()):
+            k_area, k_r, k_c = jax.random.split(k, 3)
+            frac = jax.random.uniform(k_area, (), minval=lo, maxval=hi)
+            side = jnp.clip(jnp.round(jnp.sqrt(frac * h * w)), 0, min(h, w)).astype(jnp.int32)
+            r0 = jax.random.randint(k_r, (), 0, h - side + 1)
+            c0 = jax.random.randint(k_c, (), 0, w - side + 1)
+            rows = jnp.arange(h)[:, None]
+            cols = jnp.arange(w)[None, :]
+            mask = (rows >= r0) & (rows < r0 + side) & (cols >= c0) & (cols < c0 + side)
+            out[cam] = jnp.where(mask[..., None], jnp.uint8(0), img)
+        return out
+
+
+def make(task: str, **overrides: Any) -> Env:
+    """The environment of `task` (one of envs.TASKS) with keyword overrides (see Env)."""
+    return Env(task, **overrides)

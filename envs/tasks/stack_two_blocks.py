@@ -1,0 +1,75 @@
+"""Stack Two Blocks (Wavelet Policy): stack a blue block on a red one, then a green block on the blue.
+
+Objects (public release): three 4 cm blocks: red at x in [-0.05, 0.05], y in [0.4, 0.6]; green at
+x in [0.1, 0.2], y in [0.4, 0.5]; blue at x in [0.05, 0.15], y in [0.4, 0.6]. The blue range overlaps
+both others, so spawns are drawn without interpenetration (base.sample_separated).
+
+The public release's reward describes a red-blue-green tower: 1 right touches blue; 2 blue lifted;
+3 blue touches red off the table; 4 green and red both touch blue, and neither blue nor green touches
+the table. The paper's columns, in its order Stack, Lift, Finish (nested), are read as the task's
+sequence:
+  Stack:  the blue block touches the red block and not the table (first block stacked).
+  Lift:   a gripper touches the green block and the green block does not touch the table (second
+          block picked up).
+  Finish: the tower stands: blue on red and green on blue, each within 2 cm of its stacking target
+          (the block below's top centre raised by a half-size) and tilted less than 10 degrees, blue
+          and green off the table, red on it, for HOLD_SECONDS in a row.
+"""
+
+import jax.numpy as jnp
+
+from envs.tasks import base
+
+HALF = 0.02
+
+
+def _block(name, x_range, y_range, rgba):
+    return base.ObjectSpec(
+        name=name,
+        geoms=(base.GeomSpec(name, base.box_geom((HALF,) * 3) + ' mass="0.05"'),),
+        x_range=x_range,
+        y_range=y_range,
+        z=HALF,
+        footprint=(HALF, HALF),
+        rgba=rgba,
+    )
+
+
+class StackTwoBlocks(base.Task):
+    name = "stack_two_blocks"
+    stage_names = ("Stack", "Lift", "Finish")
+    episode_seconds = 12.0
+    objects = (
+        _block("red_block", (-0.05, 0.05), (0.4, 0.6), "red"),
+        _block("green_block", (0.1, 0.2), (0.4, 0.5), "green"),
+        _block("blue_block", (0.05, 0.15), (0.4, 0.6), "blue"),
+    )
+
+    def init_carry(self):
+        return {"placed": jnp.int32(0)}
+
+    def _placed(self, q, top, bottom):
+        target = q.pos[bottom] + jnp.array([0.0, 0.0, 2 * HALF])
+        near = jnp.linalg.norm(q.pos[top] - target) < base.MAX_PLACEMENT_ERROR
+        upright = base.tilt_deg(q.mat[top]) < base.MAX_TILT_DEG
+        return q.touch(top, bottom) & ~q.touch(top, "table") & near & upright
+
+    def evaluate(self, q, carry, control_dt):
+        right_blue = q.gripper_touch("right", "blue_block")
+        blue_table = q.touch("blue_block", "table")
+        green_table = q.touch("green_block", "table")
+        blue_on_red = q.touch("blue_block", "red_block") & ~blue_table
+        green_held = (q.gripper_touch("left", "green_block") | q.gripper_touch("right", "green_block")) & ~green_table
+        tower = (
+            self._placed(q, "blue_block", "red_block")
+            & self._placed(q, "green_block", "blue_block")
+            & q.touch("red_block", "table")
+        )
+        placed = base.count_while(carry["placed"], tower)
+        finish = placed >= base.hold_steps(control_dt)
+        conditions = jnp.stack([blue_on_red, green_held, finish])
+        tower_touch = q.touch("green_block", "blue_block") & q.touch("red_block", "blue_block")
+        reward = base.act_reward(
+            [right_blue, right_blue & ~blue_table, blue_on_red, tower_touch & ~blue_table & ~green_table]
+        )
+        return conditions, reward, {"placed": placed}
