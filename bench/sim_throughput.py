@@ -1,0 +1,278 @@
+"""Simulation throughput: physics control steps/s, rendered frames/s, and both together.
+
+Measures, on the default JAX backend (CPU or GPU):
+  * render: frames/s of envs.render.Renderer over a batch of states, per batch size and resolution
+    (one camera; frames/s counts camera images);
+  * physics: control steps/s of env.step without cameras, per batch size;
+  * combined: control steps/s of env.step with one camera rendered every step (the number the
+    targets are about: >= 50,000 on one H100 at 1024 envs and 120x160; >= 30 on a 2-core CPU).
+The physics and combined parts need envs.make (the envs package); the render part runs on the task's
+scene when it exists, else on a synthetic table scene of random primitives with a similar geom count
+(--scene synthetic).
+
+Writes JSON naming the machine (platform, CPU/GPU model, JAX version and backend).
+
+Examples:
+  # this CPU (small batches)
+  python bench/sim_throughput.py --batch 1,8,64 --out bench/results/sim_throughput_cpu.json
+  # one GPU
+  python bench/sim_throughput.py --batch 64,256,1024,4096 --res 120x160,240x320,480x640 \\
+      --out bench/results/sim_throughput_h100.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from envs.render import Renderer, model_geom_rgba  # noqa: E402
+
+
+def machine_info() -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    dev = jax.devices()[0]
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "device_count": jax.device_count(),
+        "mujoco": mujoco.__version__,
+    }
+
+
+def synthetic_scene_xml(n: int = 40, seed: int = 0) -> str:
+    """A table with n - 3 random primitives (mostly capsules and boxes, like two arms) above it, a
+    floor, a directional light and the cameras 'top' and 'angle'. Every primitive is a free body."""
+    rng = np.random.default_rng(seed)
+    kinds = ["capsule"] * 5 + ["box"] * 4 + ["sphere", "cylinder", "ellipsoid"]
+    bodies = []
+    for i in range(n - 3):
+        kind = kinds[rng.integers(len(kinds))]
+        pos = rng.uniform([-0.45, 0.2, 0.02], [0.45, 0.8, 0.4])
+        euler = rng.uniform(-180, 180, 3)
+        size = {
+            "capsule": f"{rng.uniform(0.01, 0.03):.3f} {rng.uniform(0.02, 0.1):.3f}",
+            "cylinder": f"{rng.uniform(0.01, 0.03):.3f} {rng.uniform(0.02, 0.1):.3f}",
+            "box": " ".join(f"{x:.3f}" for x in rng.uniform(0.01, 0.06, 3)),
+            "sphere": f"{rng.uniform(0.01, 0.04):.3f}",
+            "ellipsoid": " ".join(f"{x:.3f}" for x in rng.uniform(0.01, 0.05, 3)),
+        }[kind]
+        rgba = " ".join(f"{x:.2f}" for x in rng.uniform(0.1, 1.0, 3))
+        bodies.append(
+            f'<body pos="{pos[0]:.3f} {pos[1]:.3f} {pos[2]:.3f}" euler="{euler[0]:.1f} {euler[1]:.1f} {euler[2]:.1f}">'
+            f'<freejoint/><geom name="g{i}" type="{kind}" size="{size}" rgba="{rgba} 1"/></body>'
+        )
+    return f"""
+<mujoco model="synthetic">
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <light pos="0 0.5 2" dir="0 0 -1" directional="true" diffuse="0.4 0.4 0.4"/>
+    <geom name="floor" type="plane" size="0 0 0.1" pos="0 0 -0.75" rgba="0.3 0.3 0.35 1"/>
+    <geom name="table" type="plane" size="0.6 0.4 0.1" pos="0 0.5 0" rgba="0.2 0.2 0.2 1"/>
+    <geom name="table_frame" type="box" size="0.6 0.4 0.02" pos="0 0.5 -0.021" rgba="0.3 0.2 0.1 1"/>
+    {''.join(bodies)}
+    <camera name="top" pos="0 0.6 0.8" xyaxes="1 0 0 0 1 0" fovy="78"/>
+    <camera name="angle" pos="0 0 0.6" xyaxes="1 0 0 0 0.6 0.8" fovy="78"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def time_fn(fn, args, min_seconds: float, max_iters: int = 1000) -> tuple[float, int]:
+    """Seconds per call of a compiled fn (after one warm-up call), and the number of timed calls."""
+    jax.block_until_ready(fn(*args))
+    n, start = 0, time.perf_counter()
+    while True:
+        out = fn(*args)
+        n += 1
+        if n >= max_iters or time.perf_counter() - start >= min_seconds:
+            break
+    jax.block_until_ready(out)
+    return (time.perf_counter() - start) / n, n
+
+
+def _try_make_env(task: str, **overrides):
+    try:
+        import envs
+    except ImportError as e:
+        return None, f"envs not importable: {e}"
+    if not hasattr(envs, "make"):
+        return None, "envs.make does not exist yet"
+    return envs.make(task, **overrides), None
+
+
+def scene_states(args, batch: int):
+    """(mj_model, batched mjx.Data [batch], description) for the render part."""
+    from mujoco import mjx
+
+    if args.scene == "task":
+        env, why = _try_make_env(args.task, image_size=(8, 8), cameras=(args.camera,))
+        if env is not None:
+            keys = jax.random.split(jax.random.key(0), batch)
+            state = jax.jit(jax.vmap(env.reset))(keys)
+            return env.mj_model, state.data, f"task {args.task}"
+        tqdm.write(f"render part: {why}; using the synthetic scene")
+    m = mujoco.MjModel.from_xml_string(synthetic_scene_xml())
+    rng = np.random.default_rng(0)
+    d = mujoco.MjData(m)
+    datas = []
+    for _ in range(min(batch, 8)):  # a few distinct poses, tiled over the batch
+        d.qpos[:] = m.qpos0
+        free = m.jnt_qposadr[m.jnt_type == mujoco.mjtJoint.mjJNT_FREE]
+        for adr in free:
+            d.qpos[adr : adr + 3] += rng.normal(0, 0.03, 3)
+        mujoco.mj_forward(m, d)
+        datas.append(mjx.put_data(m, d))
+    data = jax.tree.map(lambda *x: jnp.stack([x[i % len(x)] for i in range(batch)]), *datas)
+    return m, data, f"synthetic ({m.ngeom} geoms)"
+
+
+def bench_render(args, results):
+    for batch in args.batch:
+        m, data, desc = scene_states(args, batch)
+        for h, w in args.res:
+            if batch * h * w > args.max_pixels:
+                continue
+            r = Renderer(m, [args.camera], h, w, method=args.method)
+            rgba = jnp.asarray(model_geom_rgba(m))
+            hidden = jnp.zeros(m.ngeom, bool)
+            fn = jax.jit(jax.vmap(r.render, in_axes=(0, None, None)))
+            t0 = time.perf_counter()
+            fn = fn.lower(data, rgba, hidden).compile()
+            compile_s = time.perf_counter() - t0
+            sec, n = time_fn(fn, (data, rgba, hidden), args.seconds)
+            row = {
+                "part": "render",
+                "scene": desc,
+                "camera": args.camera,
+                "batch": batch,
+                "height": h,
+                "width": w,
+                "method": args.method,
+                "frames_per_s": batch / sec,
+                "ms_per_batch": sec * 1e3,
+                "compile_s": compile_s,
+                "timed_calls": n,
+            }
+            results.append(row)
+            tqdm.write(f"render  {desc:>24s} B={batch:5d} {h}x{w}: {batch / sec:12.1f} frames/s")
+
+
+def bench_env(args, results, part: str):
+    """physics (no camera) or combined (one camera rendered every step) control steps/s."""
+    h, w = args.res[0]
+    overrides = dict(image_size=(h, w), cameras=(args.camera,) if part == "combined" else ())
+    env, why = _try_make_env(args.task, **overrides)
+    if env is None:
+        results.append({"part": part, "skipped": why})
+        tqdm.write(f"{part}: skipped ({why})")
+        return
+    steps = args.steps_per_call
+
+    def rollout(state, key):
+        def body(state, k):
+            action = jax.random.uniform(k, (14,), minval=-0.5, maxval=0.5)
+            return env.step(state, action), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    for batch in args.batch:
+        keys = jax.random.split(jax.random.key(1), batch)
+        state = jax.jit(jax.vmap(env.reset))(keys)
+        fn = jax.jit(jax.vmap(rollout))
+        t0 = time.perf_counter()
+        fn = fn.lower(state, keys).compile()
+        compile_s = time.perf_counter() - t0
+        sec, n = time_fn(fn, (state, keys), args.seconds, max_iters=100)
+        rate = batch * steps / sec
+        row = {
+            "part": part,
+            "task": args.task,
+            "batch": batch,
+            "control_hz": float(1.0 / env.control_dt),
+            "cameras": list(overrides["cameras"]),
+            "height": h if part == "combined" else None,
+            "width": w if part == "combined" else None,
+            "control_steps_per_s": rate,
+            "compile_s": compile_s,
+            "timed_calls": n,
+            "steps_per_call": steps,
+        }
+        results.append(row)
+        tqdm.write(f"{part:8s} {args.task} B={batch:5d}: {rate:12.1f} control steps/s")
+
+
+def parse_res(text: str) -> list[tuple[int, int]]:
+    out = []
+    for item in text.split(","):
+        try:
+            h, w = (int(x) for x in item.lower().split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"resolution {item!r} is not HxW (e.g. 120x160)") from None
+        out.append((h, w))
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="JSON file to write")
+    p.add_argument("--parts", default="render,physics,combined", help="comma list of render, physics, combined")
+    p.add_argument("--batch", default="1,8,64", help="comma list of batch sizes (number of envs)")
+    p.add_argument("--res", type=parse_res, default=parse_res("120x160,240x320,480x640"),
+                   help="comma list of HxW; the first one is used by the combined part")
+    p.add_argument("--task", default="insertion")
+    p.add_argument("--camera", default="top")
+    p.add_argument("--scene", choices=("task", "synthetic"), default="task", help="scene of the render part")
+    p.add_argument("--method", choices=("scan", "reduce"), default="scan", help="Renderer method")
+    p.add_argument("--seconds", type=float, default=2.0, help="minimum timed seconds per measurement")
+    p.add_argument("--steps-per-call", type=int, default=10, help="control steps per jitted call (lax.scan)")
+    p.add_argument("--max-pixels", type=float, default=3.2e8,
+                   help="skip render sizes with batch*H*W above this (device memory)")
+    args = p.parse_args(argv)
+    args.batch = [int(b) for b in args.batch.split(",")]
+    parts = args.parts.split(",")
+    unknown = set(parts) - {"render", "physics", "combined"}
+    if unknown:
+        p.error(f"unknown --parts {sorted(unknown)}")
+
+    info = machine_info()
+    print(json.dumps(info))
+    results = []
+    for part in tqdm(parts, desc="parts"):
+        if part == "render":
+            bench_render(args, results)
+        else:
+            bench_env(args, results, part)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump({"machine": info, "args": {k: v for k, v in vars(args).items()}, "results": results}, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
