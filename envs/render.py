@@ -54,6 +54,8 @@ DEFAULT_GROUPS = (0, 1, 2)
 DEFAULT_BACKGROUND = (0.62, 0.70, 0.78)
 _DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
 _EPS = 1e-9
+# Packed hit key of a miss: the bit pattern of +inf with geom index 0 (see Renderer._pack).
+_MISS_KEY = 0x7F800000
 
 
 def _geom_name(m: mujoco.MjModel, g: int) -> str:
@@ -356,6 +358,13 @@ class Renderer:
                     f"group outside {groups} or give it alpha 0"
                 )
         self.geom_ids = np.nonzero(visible)[0].astype(np.int32)
+        if len(self.geom_ids) == 0:
+            raise ValueError(f"the model has no visible geom (groups {groups}, alpha > 0) to render")
+        # Low bits of the packed (distance, geom) key that hold the geom index (see _pack).
+        self._id_bits = max(1, int(np.ceil(np.log2(len(self.geom_ids)))))
+        if self._id_bits > 12:
+            raise ValueError(f"{len(self.geom_ids)} visible geoms: the renderer handles at most 4096")
+        self._id_mask = (1 << self._id_bits) - 1
         self._types = np.array(m.geom_type[self.geom_ids], np.int32)
         self._sizes = np.array(m.geom_size[self.geom_ids], np.float32)
         self.default_rgba = model_geom_rgba(m)
@@ -415,54 +424,62 @@ class Renderer:
             size = tuple(jnp.asarray(self._sizes[idx, i]) for i in range(3))
             groups.append((gtype, idx, w, ax, size, hid[idx]))
         if self.method == "scan":
-            return (*self._hits_scan(d, groups), centre, axes)
-        # "reduce": a loop over tiles of rays; the loop boundary materialises the hits (see
-        # _hits_scan) and bounds the [C, rays, n] intermediates.
-        ntile = self.tiles
-        r = d[0].shape[1]
-        pad = -r % ntile
-        dt = tuple(jnp.pad(x, ((0, 0), (0, pad)), constant_values=x[0, 0]).reshape(x.shape[0], ntile, -1).swapaxes(0, 1) for x in d)
-        t, k = jax.lax.map(lambda dd: self._hits_reduce(dd, groups), dt)
-        t, k = (x.swapaxes(0, 1).reshape(x.shape[1], -1)[:, :r] for x in (t, k))
+            key = self._hits_scan(d, groups)
+        else:
+            # A loop over tiles of rays: the loop boundary materialises the hits (see _hits_scan)
+            # and bounds the [C, rays, n] intermediates.
+            ntile, r = self.tiles, d[0].shape[1]
+            pad = -r % ntile
+            tiles = tuple(
+                jnp.pad(x, ((0, 0), (0, pad)), constant_values=x[0, 0]).reshape(x.shape[0], ntile, -1).swapaxes(0, 1)
+                for x in d
+            )
+            key = jax.lax.map(lambda dd: self._hits_reduce(dd, groups), tiles)
+            key = key.swapaxes(0, 1).reshape(key.shape[1], -1)[:, :r]
+        t, k = self._unpack(key)
         return t, k, centre, axes
 
-    @staticmethod
-    def _hits_scan(d, groups):
+    # The nearest hit is tracked as one int32 key per ray: the float32 bit pattern of the distance
+    # (monotonic for t >= 0) with its lowest bits replaced by the geom index. The running minimum
+    # of keys is then the nearest geom and its distance in a single min, with no selects and one
+    # array to carry. The distance loses its lowest `_id_bits` mantissa bits: a relative error
+    # below 2**(id_bits - 23) (3e-5 with 64-255 geoms, i.e. 0.03 mm at 1 m).
+    def _pack(self, t, k):
+        bits = jax.lax.bitcast_convert_type(t.astype(jnp.float32), jnp.int32)
+        return (bits & ~self._id_mask) | k
+
+    def _unpack(self, key):
+        t = jax.lax.bitcast_convert_type(key & ~self._id_mask, jnp.float32)
+        hit = t < jnp.inf
+        return t, jnp.where(hit, key & self._id_mask, -1)
+
+    def _hits_scan(self, d, groups):
         """One geom per loop step over all rays [C, R]: the loop boundary keeps XLA from fusing the
         whole geom chain into every consumer of the result (which would recompute it)."""
-        t_best = jnp.full(d[0].shape, jnp.inf, jnp.float32)
-        k_best = jnp.full(d[0].shape, -1, jnp.int32)
+        best = jnp.full(d[0].shape, _MISS_KEY, jnp.int32)
         for gtype, idx, w, ax, size, hid in groups:
 
-            def body(carry, x, gtype=gtype):
-                t_best, k_best = carry
+            def body(best, x, gtype=gtype):
                 w_g, ax_g, size_g, hid_g, k = x
                 col = lambda c: c[:, None]  # [C] -> [C, 1] against rays [C, R]
                 t = _hit(gtype, d, _tmap(col, w_g), _tmap(col, ax_g), size_g)
                 t = jnp.where(hid_g, jnp.inf, t)
-                closer = t < t_best
-                return (jnp.where(closer, t, t_best), jnp.where(closer, k, k_best)), None
+                return jnp.minimum(best, self._pack(t, k)), None
 
             xs = (_tmap(lambda c: c.T, w), _tmap(lambda c: c.T, ax), size, hid, jnp.asarray(idx, jnp.int32))
-            (t_best, k_best), _ = jax.lax.scan(body, (t_best, k_best), xs)
-        return t_best, k_best
+            best, _ = jax.lax.scan(body, best, xs)
+        return best
 
-    @staticmethod
-    def _hits_reduce(d, groups):
+    def _hits_reduce(self, d, groups):
         """All geoms of a type at once, [C, r, n], min-reduced over n; d: 3-tuple of [C, r]."""
-        t_best = jnp.full(d[0].shape, jnp.inf, jnp.float32)
-        k_best = jnp.full(d[0].shape, -1, jnp.int32)
+        best = jnp.full(d[0].shape, _MISS_KEY, jnp.int32)
         dd = tuple(x[..., None] for x in d)
         for gtype, idx, w, ax, size, hid in groups:
             row = lambda c: c[:, None, :]  # [C, n] -> [C, 1, n]
             t = _hit(gtype, dd, _tmap(row, w), _tmap(row, ax), size)
             t = jnp.where(hid, jnp.inf, t)
-            arg = jnp.argmin(t, axis=-1)
-            t = jnp.min(t, axis=-1)
-            closer = t < t_best
-            t_best = jnp.where(closer, t, t_best)
-            k_best = jnp.where(closer, jnp.asarray(idx, jnp.int32)[arg], k_best)
-        return t_best, k_best
+            best = jnp.minimum(best, self._pack(t, jnp.asarray(idx, jnp.int32)).min(axis=-1))
+        return best
 
     def cast(self, data, hidden=None):
         """Geometry buffers for each camera.
