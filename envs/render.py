@@ -547,6 +547,7 @@ class Renderer:
             raise ValueError(f"geom_rgba has shape {rgba.shape}, expected (ngeom, 4) = ({self.ngeom}, 4)")
         base = rgba[jnp.asarray(self.geom_ids)]  # [G, 4]
         kk = jnp.maximum(k, 0)
+        colour = base[kk]  # one gather of [C, R, 4]
 
         # Per colour channel: [C, R] each.
         light = [jnp.full(t.shape, self._ambient[i], jnp.float32) for i in range(3)]
@@ -559,7 +560,7 @@ class Renderer:
             light = [light[i] + extra[i] for i in range(3)]
         channels = []
         for i in range(3):
-            c = jnp.clip(base[:, i][kk] * light[i], 0.0, 1.0)
+            c = jnp.clip(colour[..., i] * light[i], 0.0, 1.0)
             c = jnp.where(hit, c, self.background[i])
             channels.append(jnp.round(c * 255.0).astype(jnp.uint8))
         hw = (self.num_cameras, self.height, self.width)
