@@ -102,17 +102,19 @@ def synthetic_scene_xml(n: int = 40, seed: int = 0) -> str:
 """
 
 
-def time_fn(fn, args, min_seconds: float, max_iters: int = 1000) -> tuple[float, int]:
-    """Seconds per call of a compiled fn (after one warm-up call), and the number of timed calls."""
+def time_fn(fn, args, min_seconds: float, max_iters: int = 1000) -> tuple[float, float, int]:
+    """Wall seconds and process CPU seconds per call of a compiled fn (after one warm-up call), and
+    the number of timed calls. On a shared CPU the CPU time is the steadier measure of work (it
+    counts all threads, so it exceeds wall time when XLA runs on several cores)."""
     jax.block_until_ready(fn(*args))
-    n, start = 0, time.perf_counter()
+    n, start, cpu_start = 0, time.perf_counter(), time.process_time()
     while True:
         out = fn(*args)
         n += 1
         if n >= max_iters or time.perf_counter() - start >= min_seconds:
             break
     jax.block_until_ready(out)
-    return (time.perf_counter() - start) / n, n
+    return (time.perf_counter() - start) / n, (time.process_time() - cpu_start) / n, n
 
 
 def _try_make_env(task: str, **overrides):
@@ -164,7 +166,7 @@ def bench_render(args, results):
             t0 = time.perf_counter()
             fn = fn.lower(data, rgba, hidden).compile()
             compile_s = time.perf_counter() - t0
-            sec, n = time_fn(fn, (data, rgba, hidden), args.seconds)
+            sec, cpu_sec, n = time_fn(fn, (data, rgba, hidden), args.seconds)
             row = {
                 "part": "render",
                 "scene": desc,
@@ -175,11 +177,15 @@ def bench_render(args, results):
                 "method": args.method,
                 "frames_per_s": batch / sec,
                 "ms_per_batch": sec * 1e3,
+                "process_cpu_ms_per_batch": cpu_sec * 1e3,
                 "compile_s": compile_s,
                 "timed_calls": n,
             }
             results.append(row)
-            tqdm.write(f"render  {desc:>24s} B={batch:5d} {h}x{w}: {batch / sec:12.1f} frames/s")
+            tqdm.write(
+                f"render  {desc:>24s} B={batch:5d} {h}x{w}: {batch / sec:12.1f} frames/s "
+                f"({batch / cpu_sec:.1f} per process-CPU second)"
+            )
 
 
 def bench_env(args, results, part: str):
@@ -208,7 +214,7 @@ def bench_env(args, results, part: str):
         t0 = time.perf_counter()
         fn = fn.lower(state, keys).compile()
         compile_s = time.perf_counter() - t0
-        sec, n = time_fn(fn, (state, keys), args.seconds, max_iters=100)
+        sec, cpu_sec, n = time_fn(fn, (state, keys), args.seconds, max_iters=100)
         rate = batch * steps / sec
         row = {
             "part": part,
@@ -219,12 +225,16 @@ def bench_env(args, results, part: str):
             "height": h if part == "combined" else None,
             "width": w if part == "combined" else None,
             "control_steps_per_s": rate,
+            "process_cpu_s_per_call": cpu_sec,
             "compile_s": compile_s,
             "timed_calls": n,
             "steps_per_call": steps,
         }
         results.append(row)
-        tqdm.write(f"{part:8s} {args.task} B={batch:5d}: {rate:12.1f} control steps/s")
+        tqdm.write(
+            f"{part:8s} {args.task} B={batch:5d}: {rate:12.1f} control steps/s "
+            f"({batch * steps / cpu_sec:.1f} per process-CPU second)"
+        )
 
 
 def parse_res(text: str) -> list[tuple[int, int]]:
@@ -262,15 +272,22 @@ def main(argv=None):
 
     info = machine_info()
     print(json.dumps(info))
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+
+    def write(results):
+        # Rewritten after every part, so an interrupted run keeps what it measured.
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({"machine": info, "args": vars(args), "results": results}, f, indent=1)
+        os.replace(tmp, args.out)
+
     results = []
     for part in tqdm(parts, desc="parts"):
         if part == "render":
             bench_render(args, results)
         else:
             bench_env(args, results, part)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"machine": info, "args": {k: v for k, v in vars(args).items()}, "results": results}, f, indent=1)
+        write(results)
     print(f"wrote {args.out}")
 
 
