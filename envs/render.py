@@ -164,8 +164,27 @@ def _hit(gtype, d, w, axes, size):
     raise ValueError(f"no intersector for geom type {gtype}")
 
 
+def _roots(a, b, c):
+    """Both roots t0 <= t1 of a t^2 + 2 b t + c = 0 (a > 0), and whether they are real."""
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    if isinstance(a, float) and a == 1.0:
+        return -b - sq, -b + sq, disc >= 0.0
+    inv = 1.0 / a
+    return (-b - sq) * inv, (-b + sq) * inv, disc >= 0.0
+
+
+def _first(*candidates):
+    """Smallest t >= 0 among (t, valid) pairs, else inf."""
+    best = None
+    for t, ok in candidates:
+        t = jnp.where(ok & (t >= 0.0), t, jnp.inf)
+        best = t if best is None else jnp.minimum(best, t)
+    return best
+
+
 def _side_of_cylinder(d, w, ww, axis, r, h):
-    """Hit of the infinite cylinder of radius r around ``axis``, kept where |z| <= h.
+    """First crossing of the side of the finite cylinder of radius r, |z| <= h, around ``axis``.
 
     Returns (t, dz, wz, dw) so callers can reuse the projections.
     """
@@ -173,22 +192,26 @@ def _side_of_cylinder(d, w, ww, axis, r, h):
     wz = _dot(w, axis)
     dw = _dot(d, w)
     a = 1.0 - dz * dz
-    # A ray (nearly) parallel to the axis never enters through the side; the caps catch it.
+    # A ray (nearly) parallel to the axis never crosses the side; the ends catch it.
     parallel = a < 1e-10
-    t = _nearest_root(jnp.where(parallel, 1.0, a), dw - dz * wz, ww - wz * wz - r * r)
-    t = jnp.where(parallel | (jnp.abs(wz + t * dz) > h), jnp.inf, t)
+    t0, t1, real = _roots(jnp.where(parallel, 1.0, a), dw - dz * wz, ww - wz * wz - r * r)
+    ok = real & ~parallel
+    # Both roots: from inside (or entering through an end) the side crossing is the far one.
+    t = _first((t0, ok & (jnp.abs(wz + t0 * dz) <= h)), (t1, ok & (jnp.abs(wz + t1 * dz) <= h)))
     return t, dz, wz, dw
 
 
 def _hit_capsule(d, w, ww, axes, r, h):
-    # The capsule is the union of the finite cylinder and two spheres at z = +-h: its entry point
-    # is the nearest entry of the three (the cylinder's flat ends lie inside the spheres).
+    # Surface = cylinder side (|z| <= h) + the outer hemispheres of the end spheres (s z >= h):
+    # the first crossing of any part, which is right from outside and from inside alike.
     t, dz, wz, dw = _side_of_cylinder(d, w, ww, axes[2], r, h)
     for s in (1.0, -1.0):
-        # Sphere centre at centre + s h a2, so w' = w - s h a2.
+        # End sphere centred at centre + s h a2, so w' = w - s h a2.
         b = dw - s * h * dz
         c = ww - 2.0 * s * h * wz + h * h - r * r
-        t = jnp.minimum(t, _nearest_root(1.0, b, c))
+        t0, t1, real = _roots(1.0, b, c)
+        cap = _first((t0, real & (s * (wz + t0 * dz) >= h)), (t1, real & (s * (wz + t1 * dz) >= h)))
+        t = jnp.minimum(t, cap)
     return t
 
 
@@ -410,7 +433,13 @@ class Renderer:
         """Nearest hit per ray: distance [C, R] (inf: miss), index into self.geom_ids [C, R] (-1)."""
         centre, axes, _, _ = self._camera_frame_geoms(data)
         d = tuple(jnp.asarray(x) for x in self._dirs)
-        hid = jnp.zeros(len(self.geom_ids), bool) if hidden is None else jnp.asarray(hidden, bool)[self.geom_ids]
+        if hidden is None:
+            hid = jnp.zeros(len(self.geom_ids), bool)
+        else:
+            hidden = jnp.asarray(hidden, bool)
+            if hidden.shape != (self.ngeom,):
+                raise ValueError(f"hidden has shape {hidden.shape}, expected (ngeom,) = ({self.ngeom},)")
+            hid = hidden[self.geom_ids]
         # Per type: w = ray origin - centre and the geom axes in the camera frame, each [C, n].
         groups = []
         for gtype in sorted(set(self._types.tolist())):

@@ -55,3 +55,22 @@ SPHERE_XML = """
 </mujoco>
 """
 
+
+# One camera inside each closed primitive: depth is then the distance to where the ray leaves it.
+INSIDE_XML = """
+<mujoco model="inside">
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <geom name="sphere" type="sphere" size="0.3" pos="0 0 0" euler="10 20 30"/>
+    <geom name="box" type="box" size="0.3 0.2 0.25" pos="2 0 0" euler="10 20 30"/>
+    <geom name="capsule" type="capsule" size="0.2 0.3" pos="4 0 0" euler="10 20 30"/>
+    <geom name="cylinder" type="cylinder" size="0.25 0.3" pos="6 0 0" euler="10 20 30"/>
+    <geom name="ellipsoid" type="ellipsoid" size="0.3 0.25 0.35" pos="8 0 0" euler="10 20 30"/>
+    <camera name="in_sphere" pos="-0.02 0.03 -0.01" xyaxes="1 0 0 0 0.8 0.6" fovy="120"/>
+    <camera name="in_box" pos="1.98 0.03 -0.01" xyaxes="1 0 0 0 0.8 0.6" fovy="120"/>
+    <camera name="in_capsule" pos="3.98 0.03 0.1" xyaxes="1 0 0 0 0.8 0.6" fovy="120"/>
+    <camera name="in_cylinder" pos="5.98 0.03 -0.01" xyaxes="1 0 0 0 0.8 0.6" fovy="120"/>
+    <camera name="in_ellipsoid" pos="7.98 0.03 -0.01" xyaxes="1 0 0 0 0.8 0.6" fovy="120"/>
+  </worldbody>
+</mujoco>
+"""

@@ -8,7 +8,7 @@ import pytest
 from mujoco import mjx
 
 from envs.render import Renderer, camera_ray_directions, model_geom_rgba, square_occlusion
-from scenes import PRIMITIVES_XML, SPHERE_XML
+from scenes import INSIDE_XML, PRIMITIVES_XML, SPHERE_XML
 
 H = W = 64
 CAMERAS = ("top", "oblique", "close", "onboard")
@@ -95,6 +95,20 @@ def test_depth_ids_normals_match_mj_ray(prim, state):
         seen_types |= set(m.geom_type[geom[hit]].tolist())
     # Every primitive type was actually hit somewhere, so each intersector was checked.
     assert seen_types >= {0, 2, 3, 4, 5, 6}, seen_types
+
+
+def test_depth_from_inside_each_primitive_matches_mj_ray():
+    """A camera inside a geom sees where its rays leave it (as mj_ray reports)."""
+    m = mujoco.MjModel.from_xml_string(INSIDE_XML)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    cameras = [m.camera(i).name for i in range(m.ncam)]
+    r = Renderer(m, cameras, 24, 24)
+    out = jax.tree.map(np.asarray, jax.jit(r.cast)(mjx.put_data(m, d), np.zeros(m.ngeom, bool)))
+    for c, cam in enumerate(cameras):
+        depth, geom, _ = mj_ray_image(m, d, cam, 24, 24)
+        assert np.all(geom == m.geom(cam[3:]).id), cam
+        assert depth_agreement(out["depth"][c], depth) >= 0.995, cam
 
 
 def test_hidden_removes_exactly_the_hidden_geoms(prim):
@@ -202,3 +216,5 @@ def test_bad_input_raises_clear_errors(prim):
         Renderer(mujoco.MjModel.from_xml_string(mesh_xml), ["c"], 8, 8)
     with pytest.raises(ValueError, match="geom_rgba has shape"):
         jax.eval_shape(prim["r"].render, mjx.put_data(m, prim["states"][0]), jnp.zeros((3, 4)))
+    with pytest.raises(ValueError, match="hidden has shape"):
+        jax.eval_shape(prim["r"].cast, mjx.put_data(m, prim["states"][0]), jnp.zeros(3, bool))
