@@ -213,7 +213,10 @@ class Env:
         self._table_geom_mask = np.zeros(self.mj_model.ngeom, dtype=bool)
         self._table_geom_mask[self.ids.table_geoms] = True
         self._geom_rgba = np.asarray(self.mj_model.geom_rgba, dtype=np.float32)
-        self._data0 = mjx.make_data(self.mjx_model)
+        data0 = mjx.make_data(self.mjx_model)
+        # Contacts are first computed by the first step; until then no contact may read as touching.
+        far = jnp.full_like(data0._impl.contact.dist, 1e6)
+        self._data0 = data0.tree_replace({"_impl.contact.dist": far})
 
         self._renderer = None
         if self.render_enabled:
@@ -332,12 +335,12 @@ class Env:
             raise ValueError(f"reset_to: qvel has shape {qvel.shape}; expected ({nv},)")
         action = self.qpos_obs(qpos) if action is None else action
         data = self._data0.replace(qpos=qpos, qvel=qvel, ctrl=self.ctrl_from_action(action))
-        # Positions, frames and cameras for the first images; contacts for the stage query. The first
-        # step recomputes everything from qpos anyway.
+        # Body, geom and site frames (for planners and images) and cameras (for images). Contacts and
+        # dynamics are left for the first step, which recomputes everything from qpos anyway.
         data = mjx.kinematics(self.mjx_model, data)
-        data = mjx.com_pos(self.mjx_model, data)
-        data = mjx.camlight(self.mjx_model, data)
-        data = mjx.collision(self.mjx_model, data)
+        if self.render_enabled:
+            data = mjx.com_pos(self.mjx_model, data)
+            data = mjx.camlight(self.mjx_model, data)
 
         k_color, k_occ = jax.random.split(key)
         color = jax.random.randint(k_color, (), 0, len(self.table_colors))
@@ -366,6 +369,44 @@ class Env:
             "task": self.task.init_carry(),
         }
         return EnvState(data=data, obs=obs, reward=zero, done=jnp.array(False), metrics=metrics, info=info)
+
+    def set_state(
+        self,
+        state: EnvState,
+        qpos: jax.Array,
+        qvel: jax.Array | None = None,
+        action: jax.Array | None = None,
+        stages: jax.Array | None = None,
+    ) -> EnvState:
+        """`state` with the physics state replaced (hand-placed tests, replay from a recorded state).
+
+        Only qpos / qvel / ctrl (and obs["qpos"], optionally the latched stages) change: the
+        position-dependent fields of data and the images refresh at the next step, whose physics
+        starts from qpos. Use `reset_to` for a fresh episode with matching images.
+
+        Args:
+          qpos: full qpos [nq]; qvel: [nv] (default 0); action: command [14] (default: hold the arm
+          pose in qpos); stages: bool [3] to pretend earlier stages were reached (default: keep).
+        """
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        qpos = jnp.asarray(qpos, dtype=jnp.float32)
+        if qpos.shape != (nq,):
+            raise ValueError(f"set_state: qpos has shape {qpos.shape}; expected ({nq},)")
+        qvel = jnp.zeros(nv, jnp.float32) if qvel is None else jnp.asarray(qvel, dtype=jnp.float32)
+        if qvel.shape != (nv,):
+            raise ValueError(f"set_state: qvel has shape {qvel.shape}; expected ({nv},)")
+        action = self.qpos_obs(qpos) if action is None else action
+        data = state.data.replace(
+            qpos=qpos, qvel=qvel, ctrl=self.ctrl_from_action(action), qacc_warmstart=jnp.zeros(nv, jnp.float32)
+        )
+        metrics = state.metrics
+        if stages is not None:
+            stages = jnp.asarray(stages, dtype=bool)
+            if stages.shape != (3,):
+                raise ValueError(f"set_state: stages has shape {stages.shape}; expected (3,)")
+            metrics = dict(metrics, stages=stages)
+        obs = dict(state.obs, qpos=self.qpos_obs(qpos))
+        return state.replace(data=data, obs=obs, metrics=metrics)
 
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         """Apply `action` [14] and advance the physics by one control period (n_substeps MJX steps)."""
@@ -443,20 +484,10 @@ class Env:
 
     def _occlude(self, key: jax.Array, images: dict) -> dict:
         """Black out a random square (area fraction ~ U[lo, hi]) of each image (u8 [H, W, 3])."""
-        h, w = self.image_size
-        lo, hi = self.bg_occlusion
-        out = {}
-        for k, (cam, img) in zip(jax.random.split(key, len(images)), images.items()):
-            k_area, k_r, k_c = jax.random.split(k, 3)
-            frac = jax.random.uniform(k_area, (), minval=lo, maxval=hi)
-            side = jnp.clip(jnp.round(jnp.sqrt(frac * h * w)), 0, min(h, w)).astype(jnp.int32)
-            r0 = jax.random.randint(k_r, (), 0, h - side + 1)
-            c0 = jax.random.randint(k_c, (), 0, w - side + 1)
-            rows = jnp.arange(h)[:, None]
-            cols = jnp.arange(w)[None, :]
-            mask = (rows >= r0) & (rows < r0 + side) & (cols >= c0) & (cols < c0 + side)
-            out[cam] = jnp.where(mask[..., None], jnp.uint8(0), img)
-        return out
+        from envs.render import square_occlusion
+
+        keys = jax.random.split(key, len(images))
+        return {cam: square_occlusion(img, k, *self.bg_occlusion) for k, (cam, img) in zip(keys, images.items())}
 
 
 def make(task: str, **overrides: Any) -> Env:

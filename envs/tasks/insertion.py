@@ -8,7 +8,7 @@ only, so it is the stop an inserted peg meets.
 Stages (paper columns): Grasp, Contact, Insert.
   Grasp:   the left gripper touches the socket, the right gripper the peg, and neither object touches
            the table (both picked up).
-  Contact: the peg touches the socket, neither touching the table.
+  Contact: the peg touches the socket (a plate or the pin), neither touching the table.
   Insert:  the peg touches the pin (so it is at least 2 cm deep in the channel, the insertion
            target) with its axis within 10 degrees of the channel's axis, neither touching the table.
 ACT's reward: 1 both grippers touch their objects; 2 and both off the table; 3 Contact; 4 Insert.
@@ -61,7 +61,9 @@ class Insertion(base.Task):
         left = q.gripper_touch("left", "socket")
         right = q.gripper_touch("right", "peg")
         off_table = ~q.touch("peg", "table") & ~q.touch("socket", "table")
-        peg_socket = q.touch("peg", "socket")
+        # The pin is part of the socket: a peg that slides in without grazing the plates still
+        # makes contact (at the pin), so the nested Insert stage stays reachable.
+        peg_socket = q.touch("peg", ("socket", "pin"))
         aligned = base.axis_angle_deg(q.mat["peg"][:, 0], q.mat["socket"][:, 0]) < base.MAX_TILT_DEG
         pin = q.touch("peg", "pin")
         grasp = left & right & off_table

@@ -80,3 +80,37 @@ def plan(env, qpos0: np.ndarray, arm: str, waypoints, rot, control_dt: float, ot
         actions[k, ik.a * 7 : ik.a * 7 + 6] = joints
         actions[k, ik.a * 7 + 6] = (1 - a) * g0 + a * g1
     return actions, worst
+
+
+def grasp_qpos(env, placements, objects, base_qpos=None):
+    """Full qpos with grippers placed top-down around points and objects at given positions.
+
+    placements: {arm: (pinch position [3], finger position x in metres)}; the other arm stays at the
+    start pose. objects: [n_obj, 3] positions (identity orientation). Returns (qpos [nq], arms action
+    [14] with the fingers' normalised positions).
+    """
+    qpos = np.asarray(env.make_qpos(objects=np.asarray(objects, np.float32)), np.float64)
+    if base_qpos is not None:
+        qpos = np.array(base_qpos, np.float64)
+    arms = np.asarray(env.qpos_obs(qpos), np.float64).copy()
+    for arm, (pinch, finger) in placements.items():
+        ik = ArmIK(env, arm)
+        joints, err = ik.solve(qpos, np.asarray(pinch, float), DOWN[arm])
+        if err > 1e-4:
+            raise RuntimeError(f"IK for the {arm} arm at {pinch} failed (error {err:.2e})")
+        a = scene.ARMS.index(arm)
+        qpos[ik.qadr] = joints
+        fl, fr = env.ids.finger_qpos[a]
+        qpos[fl], qpos[fr] = finger, -finger
+        arms[a * 7 : a * 7 + 6] = joints
+        arms[a * 7 + 6] = scene.gripper_normalize(finger)
+    return qpos.astype(np.float32), arms.astype(np.float32)
+
+
+def pinch_position(env, qpos, arm: str) -> np.ndarray:
+    """World position [3] of `arm`'s pinch site for a full qpos."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(m, d)
+    return d.site_xpos[env.ids.pinch_site[arm]].copy()
