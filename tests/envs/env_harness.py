@@ -41,14 +41,19 @@ class Harness:
 
             return jax.lax.scan(body, state, actions)
 
-        self._start = jax.jit(start)
-        self._rollout = jax.jit(rollout)
+        # Compiled ahead of time (conftest builds harnesses in background threads).
+        key = jax.random.PRNGKey(0)
+        args = (key, jnp.zeros(self.nq, jnp.float32), jnp.array(False), jnp.zeros(3, bool))
+        self._start = jax.jit(start).lower(*args).compile()
+        template = self._start(*args)
+        actions = jnp.zeros((CHUNK, 14), jnp.float32)
+        self._rollout = jax.jit(rollout).lower(template, actions).compile()
 
     def start(self, seed: int = 0, qpos=None, stages=None):
         use = qpos is not None
         qpos = np.zeros(self.nq, np.float32) if qpos is None else np.asarray(qpos, np.float32)
         stages = np.zeros(3, bool) if stages is None else np.asarray(stages, bool)
-        return self._start(jax.random.PRNGKey(seed), qpos, use, stages)
+        return self._start(jax.random.PRNGKey(seed), jnp.asarray(qpos), jnp.array(use), jnp.asarray(stages))
 
     def run(self, state, actions):
         """Step through actions [T, 14]; -> (final state, trace of numpy arrays with leading T)."""

@@ -9,6 +9,8 @@ import ik_helpers
 from envs import scene
 from envs.tasks import insertion, stack_two_blocks, transfer_plus
 
+HARNESS_TASKS = ("insertion", "transfer_plus", "stack_two_blocks")
+
 
 @pytest.mark.parametrize("task", ["insertion", "transfer_plus", "stack_two_blocks"])
 def test_short_soak(harness, task):

@@ -10,6 +10,7 @@ from envs import scene
 from envs.tasks import transfer_cube
 
 TASK = "transfer_cube"
+HARNESS_TASKS = (TASK,)
 
 
 @pytest.fixture(scope="module")
