@@ -17,7 +17,6 @@ stage flags and images both read those fields, so they agree with each other.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Sequence
 
 import flax.struct
@@ -81,7 +80,7 @@ class EnvIds:
 def _id(model, objtype, name: str) -> int:
     i = mujoco.mj_name2id(model, objtype, name)
     if i < 0:
-        raise ValueError(f"{objtype.name} {name!r} not found in model {model.names[:40]!r}")
+        raise ValueError(f"{objtype.name.removeprefix('mjOBJ_').lower()} {name!r} not found in the model")
     return i
 
 

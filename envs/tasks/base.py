@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -185,7 +185,7 @@ class ContactGroups:
             for geom in geoms:
                 gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
                 if gid < 0:
-                    raise ValueError(f"contact group {gname!r}: geom {geom!r} is not in model {model.names[:20]!r}...")
+                    raise ValueError(f"contact group {gname!r}: geom {geom!r} is not in the model")
                 if gog[gid] != len(names):
                     raise ValueError(f"geom {geom!r} is in two contact groups ({names[gog[gid]]!r}, {gname!r})")
                 gog[gid] = gi

@@ -9,9 +9,8 @@ Stages (paper columns): Lift, Stack, Finish (nested: each needs the one before).
   Finish: the paper's success rule: the blue box rests on the red one, its centre within 2 cm of the
           stacking target (the red box's top centre raised by the blue half-size), tilted less than
           10 degrees, touching the red box but not the table, with the red box on the table, for
-          HOLD_SECONDS in a row. Grippers may still touch it (the release records nothing about
-          letting go; a stack that only stands while held fails on the next steps anyway only if the
-          episode goes on, so rollouts judge the final steps).
+          HOLD_SECONDS in a row. A gripper may still touch the box (the public release does not ask
+          for a release); the placement itself must hold for the whole hold time.
 ACT-style reward (public release): 1 right touches blue; 2 and blue off the table; 3 left touches
 blue; 4 blue touches red and blue off the table.
 """
