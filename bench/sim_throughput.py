@@ -109,11 +109,12 @@ def time_fn(fn, args, min_seconds: float, max_iters: int = 1000) -> tuple[float,
     jax.block_until_ready(fn(*args))
     n, start, cpu_start = 0, time.perf_counter(), time.process_time()
     while True:
-        out = fn(*args)
+        # Wait for each call: queuing several long calls at once on the CPU backend was seen to
+        # hang (all XLA threads waiting) with a batch of 64 envs rendering inside the step scan.
+        jax.block_until_ready(fn(*args))
         n += 1
         if n >= max_iters or time.perf_counter() - start >= min_seconds:
             break
-    jax.block_until_ready(out)
     return (time.perf_counter() - start) / n, (time.process_time() - cpu_start) / n, n
 
 
