@@ -2,8 +2,8 @@
 
     policy = ScriptedPolicy(env)
     actions = jax.vmap(policy.plan)(states)        # [N, T, 14] from a batch of reset states
-    rollout = make_rollout(env)                    # reset + plan + T env steps, one jitted scan
-    out = jax.jit(rollout)(keys)
+    rollout = jax.jit(make_rollout(env))           # reset + plan + T env steps, one lax.scan
+    out = rollout(keys, no_replay(env, len(keys)))
 
 Planning. Each task turns the initial object poses into two waypoint schedules (one per arm):
 times (seconds, static), targets for the pinch point (the centre between the finger pads),
@@ -16,17 +16,21 @@ checked against MuJoCo's own kinematics in the tests) gives the pinch point, the
 the geometric Jacobian [6, 6] in closed form. Each control step runs IK_ITERS damped-least-squares
 updates dq = J^T (J J^T + lambda^2 I)^-1 e (orientation rows weighted by ORI_WEIGHT metres per
 radian, steps clipped to MAX_DQ, joints clipped to their ranges), warm-started from the previous
-step's solution, inside one `lax.scan` over the episode: one compiled IK step serves every step,
-task and batch size. Mocap welds are not used (an MJX weld went NaN in an early trial), so the
-recorded actions are exactly what the joint-controlled env executes.
+step's solution, inside one `lax.scan` over the episode (one compiled IK step serves every control
+step). The start pose has wrist_angle < 0, and pitching the gripper down crosses the wrist
+singularity (wrist_angle = 0, forearm_roll and wrist_rotate aligned); each plan therefore first
+pitches the gripper in place (READY_TIME), where no roll is asked for, which keeps the IK on the
+forearm_roll ~ 0 branch instead of the flipped (roll +-pi) one near the joint limits. Mocap welds
+are not used (an MJX weld went NaN in an early trial), so the recorded actions are exactly what
+the joint-controlled env executes.
 
 Plans are open loop, as ACT's scripted policies are: the whole joint trajectory follows from the
 reset state, so `ScriptedController` (the evaluation harness's controller interface) plans once
 in `start` and indexes the plan in `query`.
 
 Grasp geometry (all tasks). The pads are capsules along the gripper's approach axis; a gripper
-pitched down by `pitch` degrees reaches PAD_REACH(pitch) below the pinch point, so the pinch
-point is placed `lift` above an object's centre to keep the pads off the table (and, for stacked
+pitched down by `pitch` degrees reaches pad_reach(pitch) below the pinch point, so the pinch
+point is placed above an object's centre to keep the pads off the table (and, for stacked
 objects, off the object below). While an object is carried, the gripper keeps its grasp
 orientation, so "object centre at P" becomes "pinch point at P + grasp offset".
 """
@@ -35,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Sequence
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -48,15 +52,6 @@ IK_ITERS = 4
 IK_DAMPING = 0.01
 ORI_WEIGHT = 0.3
 MAX_DQ = 0.35
-# Near the wrist singularity (wrist_angle = 0: forearm_roll and wrist_rotate axes aligned) the
-# pose fixes only the sum of the two rolls; directions of the joint space the pose barely
-# constrains (singular values below NULL_DAMPING) are pulled towards the forearm_roll = 0 branch,
-# so the arm never drifts into the flipped (roll +-pi) branch and its joint limits.
-NULL_DAMPING = 0.03
-NULL_GAIN = 0.5
-_NULL_TARGET = np.zeros(6, dtype=np.float32)
-_NULL_MASK = np.array([0, 0, 0, 1, 0, 0], dtype=np.float32)
-
 _AXES = "zyyxyx"  # joint axes of scene.ARM_JOINTS in their link frames
 _OFFSETS = np.array(
     [
@@ -208,10 +203,6 @@ def ik_solve(q: jax.Array, arm: str, target_pos: jax.Array, target_rot: jax.Arra
         e = w * pose_error(pinch, rot, target_pos, target_rot)
         jw = w[:, None] * jac
         dq = jw.T @ jnp.linalg.solve(jw @ jw.T + IK_DAMPING**2 * eye, e)
-        # Secondary task in the pose's weakly constrained directions: lambda^2 (J^T J + lambda^2)^-1
-        # projects onto singular directions with singular value below lambda.
-        pull = NULL_GAIN * _NULL_MASK * (_NULL_TARGET - q)
-        dq = dq + NULL_DAMPING**2 * jnp.linalg.solve(jw.T @ jw + NULL_DAMPING**2 * eye, pull)
         dq = jnp.clip(dq, -MAX_DQ, MAX_DQ)
         return jnp.clip(q + dq, lo, hi), None
 
@@ -632,24 +623,48 @@ def _finger_dofs(env) -> np.ndarray:
     return m.jnt_dofadr[np.asarray(ids)].astype(np.int32)
 
 
+def no_replay(env, n: int, num_steps: int | None = None) -> dict:
+    """The `replay` argument of a rollout that replays nothing (every episode is planned)."""
+    t = int(num_steps or env.episode_length)
+    return {
+        "mask": jnp.zeros((n,), bool),
+        "qpos0": jnp.zeros((n, env.mj_model.nq), jnp.float32),
+        "actions": jnp.zeros((n, t, 14), jnp.float32),
+    }
+
+
+def _select(mask: jax.Array, a, b):
+    """Per-episode choice between two pytrees with a leading batch axis: a where mask, else b."""
+    return jax.tree.map(lambda x, y: jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
+
+
 def make_rollout(env, *, record: bool = True, num_steps: int | None = None):
-    """-> rollout(keys [N]) running N scripted episodes from env.reset(keys[i]) in one `lax.scan`.
+    """-> rollout(keys [N], replay) running N episodes in one `lax.scan` (jit it).
+
+    Episode i starts from env.reset(keys[i]) and executes its scripted plan, unless
+    replay["mask"][i]: then it starts from env.reset_to(split(keys[i])[1], replay["qpos0"][i]) and
+    executes replay["actions"][i] [T, 14] open loop (a recorded episode, through the same compiled
+    program that recorded it). Pass `no_replay(env, N)` to plan every episode.
 
     Returns a dict of arrays with a leading batch axis N:
       stages bool [N, 3] (latched stages at the end), stage_steps int32 [N, 3] (first control step
-      after which each stage was reached; -1 if never), actions f32 [N, T, 14], qpos0 f32 [N, nq]
-      (the reset state's full qpos), objects f32 [N, n_obj, 7] (spawn poses), ik_error f32 [N] (the
-      plan's largest pinch-point error, m), and with `record` the observations before each action,
-      time-major: obs_qpos / obs_qvel f32 [T, N, 14], images {cam: u8 [T, N, H, W, 3]},
+      after which each stage was reached; -1 if never), actions f32 [N, T, 14] (executed), qpos0
+      f32 [N, nq] (the reset state's full qpos), objects f32 [N, n_obj, 7] (spawn poses), ik_error
+      f32 [N] (the plan's largest pinch-point error, m), and with `record` the observations before
+      each action, time-major: obs_qpos / obs_qvel f32 [T, N, 14], images {cam: u8 [T, N, H, W, 3]},
       background {cam: u8 [N, H, W, 3]}.
-    jit it; vmap-free inside (batching is explicit), so one compile serves a batch size.
     """
     policy = ScriptedPolicy(env, num_steps)
     step = jax.vmap(env.step)
 
-    def rollout(keys):
+    def rollout(keys, replay):
+        mask = replay["mask"]
         states = jax.vmap(env.reset)(keys)
-        actions, errors = jax.vmap(policy.plan_with_errors)(states)  # [N, T, 14], [N, T, 2, 6]
+        rest = jax.vmap(lambda k: jax.random.split(k)[1])(keys)
+        states = _select(mask, jax.vmap(env.reset_to)(rest, replay["qpos0"]), states)
+        planned, errors = jax.vmap(policy.plan_with_errors)(states)  # [N, T, 14], [N, T, 2, 6]
+        actions = jnp.where(mask[:, None, None], replay["actions"], planned)
+        ik_error = jnp.where(mask, 0.0, jnp.linalg.norm(errors[..., :3], axis=-1).max(axis=(1, 2)))
 
         def body(carry, inputs):
             states, first = carry
@@ -676,7 +691,7 @@ def make_rollout(env, *, record: bool = True, num_steps: int | None = None):
             "actions": actions,
             "qpos0": states.data.qpos,
             "objects": jax.vmap(env.object_poses)(states.data),
-            "ik_error": jnp.linalg.norm(errors[..., :3], axis=-1).max(axis=(1, 2)),
+            "ik_error": ik_error,
         }
         if record:
             result.update(outs)
