@@ -1,0 +1,96 @@
+"""Scripted-policy success rates per task and stage (physics only, no rendering).
+
+    python bench/scripted_success.py                                   # 4 tasks x 100 episodes
+    python bench/scripted_success.py --tasks insertion --episodes 20 --batch 10
+
+Episode i of a task uses the recorder's env key fold_in(key(seed), i) (envs.record.attempt_key), so
+these are exactly the first N attempts `python -m envs.record --seed SEED` makes. For every task the
+JSON lists the per-stage success rates, the overall rate (all three stages), the attempts that
+failed with the stages they reached, the plan's largest IK error, and the compile and run times.
+Writes JSON naming the machine after each task.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+import envs  # noqa: E402
+from bench.common import machine, write_result  # noqa: E402
+from envs import record, scripted  # noqa: E402
+
+
+def run_task(task: str, episodes: int, batch: int, seed: int) -> dict:
+    env = envs.make(task, render=False)
+    rollout = jax.jit(scripted.make_rollout(env, record=False))
+    n_batches = math.ceil(episodes / batch)
+    t0 = time.perf_counter()
+    plan_all = scripted.no_replay(env, batch)
+    compiled = rollout.lower(record._attempt_keys(seed, 0, batch), plan_all).compile()
+    compile_s = time.perf_counter() - t0
+    stages, steps, ik = [], [], []
+    t0 = time.perf_counter()
+    for b in tqdm(range(n_batches), desc=task, unit="batch"):
+        out = jax.device_get(compiled(record._attempt_keys(seed, b * batch, batch), plan_all))
+        stages.append(out["stages"])
+        steps.append(out["stage_steps"])
+        ik.append(out["ik_error"])
+    run_s = time.perf_counter() - t0
+    stages = np.concatenate(stages)[:episodes]
+    steps = np.concatenate(steps)[:episodes]
+    ik = np.concatenate(ik)[:episodes]
+    ok = stages.all(axis=1)
+    return {
+        "episodes": episodes,
+        "episode_length": env.episode_length,
+        "stage_success_rate": {n: float(stages[:, k].mean()) for k, n in enumerate(env.stage_names)},
+        "success_rate": float(ok.mean()),
+        "failures": [
+            {"attempt": int(i), "stages": stages[i].astype(int).tolist()} for i in np.flatnonzero(~ok)
+        ],
+        "median_stage_step": {
+            n: (int(np.median(steps[steps[:, k] >= 0, k])) if (steps[:, k] >= 0).any() else None)
+            for k, n in enumerate(env.stage_names)
+        },
+        "max_ik_error_m": float(ik.max()),
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "env_steps_per_s": episodes * env.episode_length / run_s,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", default=",".join(envs.TASKS), help="comma-separated tasks")
+    p.add_argument("--episodes", type=int, default=100, help="episodes (seeds) per task")
+    p.add_argument("--batch", type=int, default=25, help="episodes per jitted rollout")
+    p.add_argument("--seed", type=int, default=0, help="seed of the attempt sequence")
+    p.add_argument("--out", default=None, help="JSON path (default bench/results/scripted_success_<backend>.json)")
+    args = p.parse_args(argv)
+    out = args.out or os.path.join("bench", "results", f"scripted_success_{jax.default_backend()}.json")
+    result = {
+        "benchmark": "scripted_success",
+        "machine": machine(),
+        "settings": {"episodes": args.episodes, "batch": args.batch, "seed": args.seed},
+        "tasks": {},
+    }
+    for task in args.tasks.split(","):
+        r = run_task(task, args.episodes, args.batch, args.seed)
+        result["tasks"][task] = r
+        rates = ", ".join(f"{n} {100 * v:.0f}%" for n, v in r["stage_success_rate"].items())
+        print(f"{task}: {rates}; all stages {100 * r['success_rate']:.0f}% ({r['run_s']:.0f} s + compile {r['compile_s']:.0f} s)")
+        write_result(out, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
