@@ -6,7 +6,8 @@ any field can be overridden afterwards with ``--config.<field>=<value>`` (e.g.
 ``--config.num_seeds=10 --config.optim.lr=3e-4``). If the dataset named by the config is missing
 it is recorded first with the scripted policy. A workdir that already holds checkpoints is resumed.
 Outputs in the workdir: checkpoints/ (latest), best/ (best validation), config.json,
-metrics.jsonl, tensorboard/, summary.json.
+metrics.jsonl, tensorboard/, summary.json, and for the finetune variant finetune.json
+(parameter change from the source run, R_fine, time, success: ``wavelet_jax/train/finetune.py``).
 """
 
 from __future__ import annotations

@@ -333,8 +333,21 @@ def _apply_ablation(c: ml_collections.ConfigDict, name: str) -> None:
 
 
 def _apply_finetune(c: ml_collections.ConfigDict) -> None:
-    c.finetune = ml_collections.ConfigDict(dict(from_workdir="runs/transfer_cube", checkpoint="best"))
-    c.num_steps = 20_000
+    """The paper's Q2: start every seed from a Transfer Cube run (``wavelet_jax.train.finetune``).
+
+    A fifth of the from-scratch schedule (paper silent; 20k steps at the paper's size, 60 for
+    ``smoke``), validating five times as often so the time to convergence is resolved. Success is
+    measured once after the timed span (``eval_at_end``), not by rollouts during it.
+    ``from_workdir`` must hold a run of the same model (e.g. ``configs/transfer_cube.py`` with the
+    same variants); ``checkpoint``: best | latest | a step; ``converge_tol``: relative tolerance
+    of "converged" on the best validation L1.
+    """
+    c.finetune = ml_collections.ConfigDict(
+        dict(from_workdir="runs/transfer_cube", checkpoint="best", eval_at_end=True, converge_tol=0.05)
+    )
+    c.num_steps = max(1, c.num_steps // 5)
+    c.val_every = max(1, c.val_every // 5)
+    c.eval.every = 0
 
 
 def _split_arg(arg: str | None) -> list[str]:

@@ -31,6 +31,7 @@ from wavelet_jax.data import memory as data_memory
 from wavelet_jax.data import pipeline
 from wavelet_jax.data.stats import load_or_compute_stats, write_json_atomic
 from wavelet_jax.train import checkpoint as ckpt
+from wavelet_jax.train import finetune
 from wavelet_jax.train.config import ConfigError, check_config, config_fingerprint
 from wavelet_jax.train.metrics import MetricsWriter
 from wavelet_jax.train.policies import build_policy, zeros_batch
@@ -184,6 +185,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     loss stops being finite (the last good checkpoint stays intact).
     """
     check_config(config)
+    ft = finetune.setup(config, workdir)  # fine-tuning from another run (no-op otherwise); checks it now
     _init_distributed(config)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -256,6 +258,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         step0 = 0
         state = fresh_state()
     start_step = int(step0)
+    state = ft.begin(state, start_step, pdef, tx)
 
     # ---- compiled steps --------------------------------------------------------------------
     one_step = make_train_step(pdef, tx, stats, nan_at_step=int(config.get("debug_nan_at_step", -1)))
@@ -312,6 +315,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         state = best_step_fn(state, jnp.asarray(val, jnp.float32))
         improved = val < prev_best
         writer.write(step, "val", {"l1": val, "best_l1": np.minimum(val, prev_best)})
+        ft.on_validation(step, state, writer)
         if improved.any():
             best = {"params": state.best_params, "consts": state.consts}
             best_mngr.save(step, args=ocp.args.Composite(
@@ -381,6 +385,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if do_ckpt:
                 save_latest(step)
                 last_saved = step
+        ft.finish(step, state, writer, stats)
     finally:
         pbar.close()
         mngr.wait_until_finished()

@@ -1,0 +1,668 @@
+"""Fine-tuning from another run (the paper's Q2: Transfer Cube -> Transfer Plus) and its metrics.
+
+``train.py --config configs/transfer_plus.py:finetune`` trains as usual, except that every seed
+starts from the parameters of a source workdir (``config.finetune.from_workdir``, checkpoint
+``config.finetune.checkpoint``): seed i of the new run from seed i of the source, or every seed
+from the source's only seed. Only parameters (and the frozen collections) are taken over; the
+optimizer, step counter, PRNG and best-validation tracking start fresh. The WPA reference
+theta_bg^(0) becomes the source's background encoder. The model configs must match (see
+``model_differences``), checked before any work.
+
+The training loop drives one ``FineTuning`` object (``setup`` returns a no-op for ordinary runs):
+
+  ft = setup(config, workdir)                      # checks the source; ConfigError before any work
+  state = ft.begin(state, start_step, pdef, tx)    # fresh run: the source's parameters go in
+  ft.on_validation(step, state, writer)            # metrics row + finetune.json
+  ft.finish(step, state, writer, stats)            # final metrics, wall time, final success
+
+Metrics (per seed; theta_0 = the loaded source parameters, delta = theta - theta_0, norms are
+Frobenius norms over every trainable parameter leaf of the group):
+
+* ``whole_rel`` = ||delta|| / ||theta_0|| over the whole model;
+* ``decoder_rel`` = the same over the action decoder(s) and their output projections
+  (``decoder_layout``): SE2MD decoders + Pi_R for the Wavelet Policy, the one decoder + its
+  projection for the no-WT / no-SE2MD ablations, ACT's transformer decoder; the action head g_a
+  and the positional / query embeddings are not part of it, for any method;
+* per subband R in [A_S, D_S, ..., D_1] (SE2MD only): ``subband_norm`` ||delta_R|| over
+  Dec_R and Pi_R (the R-th slice of their leading subband axis), ``subband_rel`` =
+  ||delta_R|| / ||theta_0,R||, and ``subband_share`` = ||delta_R||^2 / sum_R' ||delta_R'||^2;
+* ``r_fine`` = share(D_1) + share(D_2) = (||delta_D1||^2 + ||delta_D2||^2) / sum_R ||delta_R||^2.
+
+Squared norms, because the subband decoders partition the scale-decoder parameters: the squared
+update norm of the scale decoders is exactly the sum of the per-subband squared norms, so the
+shares are a decomposition of "the scale-decoder parameter update norm" that sums to 1 (plain
+norms do not add up: ||delta|| < sum_R ||delta_R||). Every subband decoder has the same number of
+parameters, so an update spread evenly over the four gives R_fine = 0.5. For the no-WT, no-SE2MD
+and ACT models (no per-subband decoders) ``r_fine`` and the subband entries are null.
+
+Time: ``wall_time_s`` is the wall clock from ``begin`` (source loaded, before compilation) to the
+last step, so it includes compilation, validation and checkpoints and, if ``config.eval.every``
+> 0, the loop's rollouts (the ``finetune`` variant sets it to 0); resumed runs add the time
+before the interruption (up to its last validation). ``time_to_best_s`` / ``steps_to_best`` is
+when the best validation L1 was reached, ``time_to_converge_s`` / ``steps_to_converge`` the first
+validation within ``config.finetune.converge_tol`` (relative) of the run's best validation L1.
+Seeds train together (vmapped), so the total time is one number per run.
+
+Final success (% of episodes that reach the task's last stage, and every stage): the loop's
+rollout evaluation at the last step if ``config.eval.every`` > 0; otherwise, when
+``config.finetune.eval_at_end`` and an environment can be built, ``config.eval.episodes``
+rollouts of the final parameters after the timed span. Both evaluate the parameters at the last
+step, the same parameters the ``final`` change metrics describe (``best`` holds the change of the
+best-validation parameters, what ``evaluate.py`` loads by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from wavelet_jax.train.config import ConfigError
+
+__all__ = [
+    "FINE_SUBBANDS",
+    "ALLOWED_MODEL_DIFFERENCES",
+    "DecoderLayout",
+    "FineTuning",
+    "decoder_layout",
+    "method_label",
+    "model_differences",
+    "r_fine",
+    "setup",
+    "subband_names",
+    "summarize",
+    "update_sq_norms",
+]
+
+log = logging.getLogger(__name__)
+
+FINE_SUBBANDS = ("D1", "D2")
+# Model fields that may differ between the source and the fine-tuning run: they change neither the
+# parameter tree nor what a parameter means (compute dtype, rematerialisation, dropout rate).
+ALLOWED_MODEL_DIFFERENCES = ("model.dtype", "model.remat", "model.dropout")
+FILENAME = "finetune.json"
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameter groups and norms (pure; no training code)
+# --------------------------------------------------------------------------------------------------
+
+
+def subband_names(levels: int) -> tuple[str, ...]:
+    """Names of the subbands in the order of the SE2MD parameter axis: [A_S, D_S, ..., D_1]."""
+    levels = int(levels)
+    if levels < 1:
+        raise ValueError(f"subband_names: levels S must be >= 1, got {levels}")
+    return (f"A{levels}",) + tuple(f"D{s}" for s in range(levels, 0, -1))
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderLayout:
+    """Where the decoder parameters sit in ``variables["params"]`` (top-level keys).
+
+    ``decoder``: every key of the decoder group. ``subbands``: the keys (a subset of ``decoder``)
+    whose leaves carry a leading subband axis, in the order ``names``; empty without SE2MD.
+    """
+
+    decoder: tuple[str, ...]
+    subbands: tuple[str, ...] = ()
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not set(self.subbands) <= set(self.decoder):
+            raise ValueError(f"DecoderLayout: subband keys {self.subbands} must be part of the decoder keys {self.decoder}")
+        if bool(self.subbands) != bool(self.names):
+            raise ValueError(f"DecoderLayout: subband keys {self.subbands} and names {self.names} must both be given or both empty")
+
+    @property
+    def has_subbands(self) -> bool:
+        return bool(self.names)
+
+
+def decoder_layout(config: ml_collections.ConfigDict) -> DecoderLayout:
+    """The decoder group of a run config's model (see the module docstring)."""
+    if config.policy == "act":
+        return DecoderLayout(decoder=("decoder",))
+    m = config.model
+    if not m.get("use_wavelet", True):
+        return DecoderLayout(decoder=("decoder", "decoder_proj"))
+    if not m.get("use_se2md", True):
+        return DecoderLayout(decoder=("shared_decoder", "shared_proj"))
+    keys = ("se2md_decoders", "band_proj")
+    return DecoderLayout(decoder=keys, subbands=keys, names=subband_names(int(m.levels)))
+
+
+def method_label(config: Mapping[str, Any]) -> str:
+    """Short name of a run's method for tables and plots: ACT, Wavelet Policy, w/o WT, ..."""
+    if config.get("policy", "wavelet") == "act":
+        return "ACT"
+    m = config["model"]
+    off = [name for key, name in (("use_wavelet", "WT"), ("use_se2md", "SE2MD"), ("use_wpm", "WPM")) if not m.get(key, True)]
+    label = "Wavelet Policy" if not off else "w/o " + ", ".join(off)
+    wavelet = m.get("wavelet", "haar")
+    return label if wavelet == "haar" or not m.get("use_wavelet", True) else f"{label} ({wavelet})"
+
+
+def _sq(x) -> jax.Array:
+    x = jnp.asarray(x, jnp.float32)
+    return jnp.sum(x * x)
+
+
+def update_sq_norms(params, init, layout: DecoderLayout, trainable=None) -> dict[str, jax.Array]:
+    """Squared norms of ``delta = params - init`` and of ``init`` for ONE seed (no seed axis).
+
+    ``params`` / ``init``: parameter trees of equal structure (``variables["params"]``);
+    ``trainable``: optional bool tree of the same structure, False leaves (frozen BatchNorm) are
+    left out of every group. -> {"delta_model", "init_model", "delta_decoder", "init_decoder"}
+    (float32 scalars) and, with subbands, {"delta_subband", "init_subband"} (float32 [R]).
+    Pure jnp: jit / vmap it over a seed axis.
+    """
+    for key in layout.decoder:
+        if key not in params:
+            raise ValueError(f"update_sq_norms: the parameters have no decoder entry {key!r} (top-level keys: {sorted(params)})")
+    if jax.tree.structure(params) != jax.tree.structure(init):
+        raise ValueError("update_sq_norms: params and init have different tree structures")
+    mask = trainable if trainable is not None else jax.tree.map(lambda _: True, params)
+    R = len(layout.names)
+    out = {k: jnp.zeros((), jnp.float32) for k in ("delta_model", "init_model", "delta_decoder", "init_decoder")}
+    if R:
+        out["delta_subband"] = jnp.zeros((R,), jnp.float32)
+        out["init_subband"] = jnp.zeros((R,), jnp.float32)
+    flat_p = jax.tree_util.tree_flatten_with_path(params)[0]
+    flat_0 = jax.tree.leaves(init)
+    flat_m = jax.tree.leaves(mask)
+    for (path, p), p0, keep in zip(flat_p, flat_0, flat_m):
+        if not keep:
+            continue
+        top = getattr(path[0], "key", str(path[0]))
+        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        if tuple(np.shape(p)) != tuple(np.shape(p0)):
+            raise ValueError(f"update_sq_norms: {name} has shape {np.shape(p)} but its initial value {np.shape(p0)}")
+        d = jnp.asarray(p, jnp.float32) - jnp.asarray(p0, jnp.float32)
+        dsq, isq = _sq(d), _sq(p0)
+        out["delta_model"] += dsq
+        out["init_model"] += isq
+        if top in layout.decoder:
+            out["delta_decoder"] += dsq
+            out["init_decoder"] += isq
+        if top in layout.subbands:
+            if np.ndim(p) < 1 or np.shape(p)[0] != R:
+                raise ValueError(
+                    f"update_sq_norms: {name} has shape {np.shape(p)}; expected a leading subband axis of "
+                    f"size {R} ({', '.join(layout.names)})"
+                )
+            axes = tuple(range(1, np.ndim(p)))
+            out["delta_subband"] += jnp.sum(d * d, axis=axes)
+            p0f = jnp.asarray(p0, jnp.float32)
+            out["init_subband"] += jnp.sum(p0f * p0f, axis=axes)
+    return out
+
+
+def r_fine(subband_sq: Sequence[float], names: Sequence[str]) -> float:
+    """(||delta_D1||^2 + ||delta_D2||^2) / sum_R ||delta_R||^2 from per-subband squared update
+    norms in the order ``names``; the fine subbands that exist count (only D1 for S = 1).
+    NaN when nothing changed."""
+    sq = np.asarray(subband_sq, np.float64)
+    if sq.shape != (len(names),):
+        raise ValueError(f"r_fine: {sq.shape[0] if sq.ndim else sq} squared norms for subbands {tuple(names)}")
+    total = float(sq.sum())
+    if total <= 0.0:
+        return math.nan
+    return float(sum(sq[i] for i, n in enumerate(names) if n in FINE_SUBBANDS) / total)
+
+
+def _ratio(a: float, b: float) -> float:
+    return float(a / b) if b > 0 else math.nan
+
+
+def summarize(sq: Mapping[str, Any], layout: DecoderLayout) -> list[dict[str, Any]]:
+    """Per-seed metrics from ``update_sq_norms`` output with a leading seed axis (numpy or jax).
+
+    -> one dict per seed: whole_norm, whole_rel, decoder_norm, decoder_rel, and with subbands
+    subband_norm / subband_rel / subband_share ({name: value}) and r_fine; without, r_fine = None.
+    """
+    get = {k: np.asarray(jax.device_get(v), np.float64) for k, v in sq.items()}
+    seeds = get["delta_model"].shape[0]
+    rows = []
+    for i in range(seeds):
+        row = {
+            "whole_norm": math.sqrt(get["delta_model"][i]),
+            "whole_rel": _ratio(math.sqrt(get["delta_model"][i]), math.sqrt(get["init_model"][i])),
+            "decoder_norm": math.sqrt(get["delta_decoder"][i]),
+            "decoder_rel": _ratio(math.sqrt(get["delta_decoder"][i]), math.sqrt(get["init_decoder"][i])),
+        }
+        if layout.has_subbands:
+            dsq, isq = get["delta_subband"][i], get["init_subband"][i]
+            total = float(dsq.sum())
+            row["subband_norm"] = {n: math.sqrt(dsq[r]) for r, n in enumerate(layout.names)}
+            row["subband_rel"] = {n: _ratio(math.sqrt(dsq[r]), math.sqrt(isq[r])) for r, n in enumerate(layout.names)}
+            row["subband_share"] = {n: _ratio(dsq[r], total) for r, n in enumerate(layout.names)}
+            row["r_fine"] = r_fine(dsq, layout.names)
+        else:
+            row["subband_norm"] = row["subband_rel"] = row["subband_share"] = None
+            row["r_fine"] = None
+        rows.append(row)
+    return rows
+
+
+def _writer_metrics(rows: list[dict], layout: DecoderLayout) -> dict[str, np.ndarray]:
+    """Per-seed rows -> {name: [S]} for ``MetricsWriter`` (subband entries only where they apply)."""
+    out = {k: np.asarray([r[k] for r in rows]) for k in ("whole_rel", "decoder_rel", "whole_norm", "decoder_norm")}
+    if layout.has_subbands:
+        out["r_fine"] = np.asarray([r["r_fine"] for r in rows], np.float64)
+        for n in layout.names:
+            out[f"subband_norm_{n}"] = np.asarray([r["subband_norm"][n] for r in rows])
+            out[f"subband_share_{n}"] = np.asarray([r["subband_share"][n] for r in rows])
+    return out
+
+
+def _clean(obj):
+    """JSON-safe: NaN / inf -> None, numpy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# Config checks
+# --------------------------------------------------------------------------------------------------
+
+
+def _architecture(config: Mapping[str, Any]) -> dict[str, Any]:
+    """Flat {field: value} of everything that decides the parameter tree and its meaning."""
+    out = {
+        "policy": config.get("policy", "wavelet"),
+        "cameras": list(config["cameras"]),
+        "image_size": list(config["image_size"]),
+        "horizon": int(config["horizon"]),
+    }
+    model = config["model"]
+    model = model.to_dict() if hasattr(model, "to_dict") else dict(model)
+    out.update({f"model.{k}": v for k, v in model.items()})
+    return json.loads(json.dumps(out))  # tuples and lists compare equal
+
+
+def model_differences(source: Mapping[str, Any], target: Mapping[str, Any]) -> list[str]:
+    """Fields (policy, cameras, image_size, horizon, model.*) where two run configs differ, each as
+    "field (source X, here Y)"; ``ALLOWED_MODEL_DIFFERENCES`` are ignored."""
+    a, b = _architecture(source), _architecture(target)
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        if k in ALLOWED_MODEL_DIFFERENCES:
+            continue
+        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
+        if va != vb:
+            diffs.append(f"{k} (source {va!r}, here {vb!r})")
+    return diffs
+
+
+def _source_seed_index(num_source: int, num_target: int, source_dir) -> list[int]:
+    if num_source == 1:
+        return [0] * num_target
+    if num_source >= num_target:
+        return list(range(num_target))
+    raise ConfigError(
+        f"config.num_seeds = {num_target} but the fine-tuning source {source_dir} trained {num_source} seeds: "
+        "seed i starts from source seed i, so the source needs one seed or at least as many as this run"
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# The training-loop side
+# --------------------------------------------------------------------------------------------------
+
+
+class NoFineTuning:
+    """What ``setup`` returns for an ordinary run: every hook does nothing."""
+
+    enabled = False
+
+    def begin(self, state, start_step, pdef, tx):
+        return state
+
+    def on_validation(self, step, state, writer) -> None:
+        return None
+
+    def finish(self, step, state, writer, stats) -> None:
+        return None
+
+
+def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike):
+    """``FineTuning`` if the config has ``finetune.from_workdir``, else a no-op ``NoFineTuning``.
+    Raises ``ConfigError`` (before any work) for a missing source or a mismatched model."""
+    ft = config.get("finetune")
+    if ft is None or not ft.get("from_workdir"):
+        return NoFineTuning()
+    return FineTuning(config, workdir)
+
+
+class FineTuning:
+    """Starts a run from a source workdir's parameters and records the adaptation metrics.
+
+    See the module docstring for the hooks and the metrics; ``finetune.json`` in the workdir holds
+    the source, the definitions, one entry per validation (``history``) and the ``final`` entry.
+    """
+
+    enabled = True
+
+    def __init__(self, config: ml_collections.ConfigDict, workdir: str | os.PathLike):
+        from wavelet_jax.train import checkpoint as ckpt
+
+        self.config = config
+        self.workdir = Path(workdir)
+        ft = config.finetune
+        self.source_dir = Path(ft.from_workdir)
+        self.checkpoint = ft.get("checkpoint", "best")
+        self.converge_tol = float(ft.get("converge_tol", 0.05))
+        self.eval_at_end = bool(ft.get("eval_at_end", True))
+        where = f"config.finetune.from_workdir = {str(self.source_dir)!r}"
+        if not self.source_dir.is_dir():
+            raise ConfigError(f"{where}: no such directory (train the source run first, e.g. on Transfer Cube)")
+        try:
+            meta = ckpt.load_meta(self.source_dir)
+        except ckpt.CheckpointError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        self.source_config = ml_collections.ConfigDict(meta["config"])
+        diffs = model_differences(self.source_config, config)
+        if diffs:
+            raise ConfigError(
+                f"{where}: its model differs from this run's in {len(diffs)} field(s): " + "; ".join(diffs)
+                + f". Fine-tuning needs the same architecture (only {', '.join(ALLOWED_MODEL_DIFFERENCES)} may differ)"
+            )
+        if self.checkpoint not in ("best", "latest"):
+            try:
+                self.checkpoint = int(self.checkpoint)
+            except (TypeError, ValueError):
+                raise ConfigError(
+                    f"config.finetune.checkpoint must be 'best', 'latest' or a step number, got {self.checkpoint!r}"
+                ) from None
+        sub = "best" if self.checkpoint == "best" else "checkpoints"
+        d = self.source_dir / sub
+        steps = sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.is_dir() else []
+        if not steps:
+            raise ConfigError(f"{where}: no {sub}/ checkpoint to start from (config.finetune.checkpoint = {self.checkpoint!r})")
+        if isinstance(self.checkpoint, int) and self.checkpoint not in steps:
+            raise ConfigError(f"{where}: no checkpoint at step {self.checkpoint}; available: {steps}")
+        self.source_seeds = list(meta["seeds"])
+        num_seeds = int(config.num_seeds)
+        self.seed_index = _source_seed_index(len(self.source_seeds), num_seeds, self.source_dir)
+        self.seeds = [int(config.seed) + i for i in range(num_seeds)]
+        self.layout = decoder_layout(config)
+        self.path = self.workdir / FILENAME
+        self.record: dict[str, Any] | None = None
+        self._t0 = None
+        self._norms = None
+        self._init_params = None
+        self._pdef = None
+
+    # ---- start ---------------------------------------------------------------------------------
+
+    def begin(self, state, start_step: int, pdef, tx):
+        """Loads the source parameters; a fresh run (``start_step`` == 0) starts from them.
+
+        ``state``: the run's TrainState with a leading seed axis. -> the state to train.
+        """
+        from wavelet_jax.train import checkpoint as ckpt
+
+        t_begin = time.time()
+        try:
+            src = ckpt.load_policy(self.source_dir, self.checkpoint, seeds=self.seed_index)
+        except ckpt.CheckpointError as e:
+            raise ConfigError(f"config.finetune.from_workdir = {str(self.source_dir)!r}: {e}") from None
+        params = src.variables["params"]
+        want = jax.tree.map(lambda x: tuple(x.shape), state.params)
+        have = jax.tree.map(lambda x: tuple(np.shape(x)), params)
+        if jax.tree.structure(want) != jax.tree.structure(have) or want != have:
+            bad = _first_mismatch(have, want)
+            raise ConfigError(
+                f"config.finetune.from_workdir = {str(self.source_dir)!r}: its parameters do not fit this model ({bad})"
+            )
+        previous = self._load_record()
+        if previous is not None:
+            was = previous.get("source", {})
+            if was.get("workdir") != str(self.source_dir.absolute()) or was.get("step") != int(src.step):
+                raise ConfigError(
+                    f"{self.path} records fine-tuning from {was.get('workdir')} step {was.get('step')}, but the config "
+                    f"now names {self.source_dir.absolute()} whose {self.checkpoint} checkpoint is step {src.step}; "
+                    "use another --workdir"
+                )
+        shardings = jax.tree.map(lambda x: x.sharding, state)
+        param_sharding = shardings.params
+        init_params = jax.device_put(params, param_sharding)
+        if int(start_step) == 0:
+            frozen = {k: v for k, v in src.variables.items() if k != "params"}
+
+            def start(st, p, other):
+                variables = dict(other, params=p)
+                return st.replace(
+                    params=p,
+                    opt_state=jax.vmap(tx.init)(p),
+                    consts=jax.vmap(pdef.consts)(variables),
+                    best_params=jax.tree.map(jnp.copy, p),
+                )
+
+            state = jax.jit(start, out_shardings=shardings, donate_argnums=0)(state, init_params, frozen)
+            print(
+                f"fine-tuning from {self.source_dir} ({self.checkpoint} checkpoint, step {src.step}; "
+                f"seeds {[self.source_seeds[i] for i in self.seed_index]})", flush=True,
+            )
+        self._init_params = init_params
+        self._pdef = pdef
+        trainable = pdef.trainable(src.seed_variables(0))
+        self._norms = jax.jit(jax.vmap(lambda p, p0: update_sq_norms(p, p0, self.layout, trainable)))
+        history = [h for h in (previous or {}).get("history", []) if h["step"] <= int(start_step)]
+        elapsed = history[-1]["wall_time_s"] if history and int(start_step) > 0 else 0.0
+        self._t0 = t_begin - elapsed
+        self.record = {
+            "method": method_label(self.config),
+            "policy": self.config.policy,
+            "task": self.config.task,
+            "seeds": self.seeds,
+            "source": {
+                "workdir": str(self.source_dir.absolute()),
+                "task": self.source_config.get("task"),
+                "checkpoint": self.checkpoint,
+                "step": int(src.step),
+                "seeds": [self.source_seeds[i] for i in self.seed_index],
+            },
+            "subbands": list(self.layout.names),
+            "fine_subbands": [n for n in self.layout.names if n in FINE_SUBBANDS],
+            "decoder_params": list(self.layout.decoder),
+            "definitions": DEFINITIONS,
+            "machine": _machine(),
+            "history": history,
+        }
+        return state
+
+    def _load_record(self) -> dict | None:
+        if not self.path.exists():
+            return None
+        try:
+            return json.loads(self.path.read_text())
+        except json.JSONDecodeError:  # cut by a kill between write and rename is impossible; a hand edit
+            log.warning("%s is not valid JSON; starting its history anew", self.path)
+            return None
+
+    def _write(self) -> None:
+        if jax.process_index() == 0:
+            from wavelet_jax.data.stats import write_json_atomic
+
+            write_json_atomic(self.path, _clean(self.record))
+
+    def _metrics(self, params) -> list[dict]:
+        return summarize(self._norms(params, self._init_params), self.layout)
+
+    # ---- during training -----------------------------------------------------------------------
+
+    def on_validation(self, step: int, state, writer) -> None:
+        """After each validation (``state`` already holds the updated best): a ``finetune`` row in
+        metrics.jsonl and an entry in finetune.json's history."""
+        rows = self._metrics(state.params)
+        now = time.time() - self._t0
+        best_val = np.asarray(jax.device_get(state.best_val), np.float64)
+        best_step = np.asarray(jax.device_get(state.best_step)).astype(int)
+        writer.write(step, "finetune", dict(_writer_metrics(rows, self.layout), wall_time_s=now))
+        hist = [h for h in self.record["history"] if h["step"] < step]
+        hist.append({"step": int(step), "wall_time_s": now, "best_val_l1": best_val.tolist(),
+                     "best_step": best_step.tolist(), "seeds": rows})
+        self.record["history"] = hist
+        self._write()
+
+    def finish(self, step: int, state, writer, stats) -> None:
+        """After the last step: final metrics (final and best-validation parameters), times,
+        final success; written to finetune.json ``final`` and a ``finetune_final`` row."""
+        wall = time.time() - self._t0
+        final = self._metrics(state.params)
+        best = self._metrics(state.best_params)
+        best_val = np.asarray(jax.device_get(state.best_val), np.float64)
+        best_step = np.asarray(jax.device_get(state.best_step)).astype(int)
+        hist = self.record["history"]
+        S = len(self.seeds)
+        to_best, steps_conv, to_conv = [None] * S, [None] * S, [None] * S
+        for i in range(S):
+            for h in hist:
+                if h["step"] == best_step[i]:
+                    to_best[i] = h["wall_time_s"]
+            if math.isfinite(best_val[i]):
+                limit = best_val[i] * (1.0 + self.converge_tol)
+                for h in hist:
+                    v = h["best_val_l1"][i]
+                    if v is not None and v <= limit:
+                        steps_conv[i], to_conv[i] = h["step"], h["wall_time_s"]
+                        break
+        old = self.record.get("final") or (self._load_record() or {}).get("final") or {}
+        if old.get("step") == step and old.get("wall_time_s") is not None:
+            wall = old["wall_time_s"]  # a finished run started again: nothing was trained
+        success = self._known_success(step, old)
+        self.record["final"] = {
+            "step": int(step),
+            "wall_time_s": wall,
+            "best_val_l1": best_val.tolist(),
+            "steps_to_best": best_step.tolist(),
+            "time_to_best_s": to_best,
+            "steps_to_converge": steps_conv,
+            "time_to_converge_s": to_conv,
+            "converge_tol": self.converge_tol,
+            "seeds": final,
+            "best": best,
+        }
+        if success is None:
+            # Written before the rollouts, so a failing simulator loses no metric; a later run of
+            # the same workdir evaluates again.
+            self.record["final"].update(success=None, final_success=None, success_source="evaluation did not finish")
+            self._write()
+            success = self._evaluate(state, stats)
+        self.record["final"].update(success)
+        self._write()
+        out = dict(_writer_metrics(final, self.layout), wall_time_s=wall)
+        if success.get("final_success") is not None:
+            out["final_success"] = np.asarray(success["final_success"], np.float64)
+        writer.write(step, "finetune_final", out)
+
+    def _known_success(self, step: int, old: dict) -> dict | None:
+        """The success entry ({"success": {stage: [S]} | None, "final_success": [S] | None,
+        "success_source": str}) without running rollouts, or None when they must run."""
+        none = lambda why: {"success": None, "final_success": None, "success_source": why}  # noqa: E731
+        if int(self.config.eval.get("every", 0)) > 0:
+            # The loop evaluated the last step already (its rollouts run at the last step too);
+            # only process 0 writes metrics.jsonl, and only process 0 writes finetune.json.
+            row = _eval_row(self.workdir / "metrics.jsonl", step) if jax.process_index() == 0 else None
+            if row is not None:
+                return _success_entry(row, f"rollout evaluation of the training loop at step {step} (config.eval.every)")
+            return none(f"no eval row of step {step} in metrics.jsonl (config.eval.every > 0)")
+        if old.get("step") == step and old.get("final_success") is not None:
+            return {k: old[k] for k in ("success", "final_success", "success_source")}
+        if not self.eval_at_end:
+            return none("not evaluated (config.finetune.eval_at_end = False)")
+        if int(self.config.eval.episodes) <= 0:
+            return none("not evaluated (config.eval.episodes = 0)")
+        return None
+
+    def _evaluate(self, state, stats) -> dict:
+        """Rollouts of the final parameters (``TrainingEvaluator``, ``config.eval`` settings)."""
+        from wavelet_jax.evaluation import harness
+
+        try:
+            evaluator = harness.TrainingEvaluator(self.config, self._pdef, stats)
+        except Exception as e:  # no simulator here, or the task has no env: report, do not fail the run
+            msg = f"not evaluated (no environment for task {self.config.task!r}: {type(e).__name__}: {e})"
+            print(f"warning: {msg}", flush=True)
+            return {"success": None, "final_success": None, "success_source": msg}
+        print(f"evaluating the fine-tuned parameters: {self.config.eval.episodes} episodes per seed", flush=True)
+        res = evaluator(state)
+        return _success_entry(
+            {k: np.asarray(v).tolist() for k, v in res.items()},
+            f"{self.config.eval.episodes} rollouts per seed of the final parameters after training (config.finetune.eval_at_end)",
+        )
+
+
+def _eval_row(path: Path, step: int) -> dict | None:
+    """The last ``eval`` row of ``step`` in a metrics.jsonl (None if there is none)."""
+    if not path.exists():
+        return None
+    found = None
+    for line in path.read_text().splitlines():
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if r.get("split") == "eval" and r.get("step") == step:
+            found = r
+    return found
+
+
+def _success_entry(row: Mapping[str, Any], source: str) -> dict:
+    stages = {k[len("success_"):]: (v if isinstance(v, list) else [v]) for k, v in row.items() if k.startswith("success_")}
+    if not stages:
+        return {"success": None, "final_success": None, "success_source": f"{source}: no success_* values"}
+    last = list(stages)[-1]  # stages are logged in task order; the last one is task completion
+    return {"success": stages, "final_success": stages[last], "success_source": f"{source}; final = stage {last!r}"}
+
+
+def _first_mismatch(have, want) -> str:
+    fh = {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(have, is_leaf=lambda x: isinstance(x, tuple))[0]}
+    fw = {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(want, is_leaf=lambda x: isinstance(x, tuple))[0]}
+    for k in sorted(set(fh) | set(fw)):
+        if fh.get(k) != fw.get(k):
+            return f"{k}: source {fh.get(k, 'absent')}, this model {fw.get(k, 'absent')}"
+    return "tree structures differ"
+
+
+def _machine() -> dict:
+    import platform
+
+    dev = jax.devices()[0]
+    return {"platform": platform.platform(), "backend": jax.default_backend(), "device": dev.device_kind,
+            "device_count": jax.device_count(), "jax": jax.__version__}
+
+
+DEFINITIONS = {
+    "theta_0": "the source run's parameters loaded at the start of fine-tuning (per seed)",
+    "whole_rel": "||theta - theta_0|| / ||theta_0|| over every trainable parameter",
+    "decoder_rel": "the same over the action decoder(s) and their output projections (decoder_params)",
+    "subband_norm": "||delta_R|| over Dec_R and Pi_R of subband R",
+    "subband_share": "||delta_R||^2 / sum_R' ||delta_R'||^2 (sums to 1)",
+    "r_fine": "(||delta_D1||^2 + ||delta_D2||^2) / sum_R ||delta_R||^2; null without per-subband decoders",
+    "wall_time_s": "wall clock from loading the source to the last step (compilation, validation, checkpoints included)",
+    "time_to_converge_s": "wall clock at the first validation within converge_tol of the run's best validation L1",
+    "final_success": "% of rollouts reaching the task's last stage, parameters of the last step",
+}
