@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# The GPU benchmark set in one command (one machine start): each step under its own time limit, all
+# results JSON and logs bundled into $OUT/gpu_results.tar.gz after every step (so a step that runs out
+# of time still returns what the others measured).
+#
+#   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
+#
+# Steps: latency sim train record backbones loader eval parity. Needs OUT (a directory) set; results
+# also land in bench/results/ of the machine's checkout.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+: "${OUT:?set OUT to a directory}"
+RES="$OUT/results"
+mkdir -p "$RES"
+export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
+steps=("$@")
+[ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity)
+
+bundle() { tar -czf "$OUT/gpu_results.tar.gz" -C "$OUT" results; }
+run_step() {  # name limit_s command...
+  local name=$1 limit=$2; shift 2
+  local t0=$SECONDS
+  echo "=== $name (limit ${limit}s): $*"
+  timeout --signal=KILL "$limit" "$@" >"$RES/$name.log" 2>&1
+  local rc=$?
+  echo "=== $name rc=$rc in $((SECONDS - t0))s"
+  tail -n 15 "$RES/$name.log"
+  bundle
+}
+
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$RES/nvidia_smi.txt" 2>&1
+for s in "${steps[@]}"; do
+  case $s in
+    latency) run_step latency 150 python bench/latency.py --repeats 100 --out "$RES/latency_h100.json" ;;
+    sim) run_step sim 170 python bench/sim_throughput.py --batch 64,256,1024,4096 --res 120x160,240x320 \
+           --seconds 1.5 --out "$RES/sim_throughput_h100.json" ;;
+    train) run_step train 130 python bench/train_throughput.py --image 480x640 --batch 32 \
+             --seeds 1,4,10 --repeats 10 --out "$RES/train_throughput_h100.json" ;;
+    record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
+              --batch 50 --out "$RES/record_speed_h100_480x640.json" ;;
+    backbones) run_step backbones 60 python bench/backbones.py --batch 32 --iters 10 \
+                 --out "$RES/backbones_h100.json" ;;
+    loader) run_step loader 60 python bench/loader_throughput.py --sizes 240x320,480x640 --workers 0,4,8 \
+              --memory --out "$RES/loader_throughput_h100.json" ;;
+    eval) run_step eval 150 python bench/eval_throughput.py --out "$RES/eval_throughput_h100.json" ;;
+    parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
+              -k "torchvision" -p no:cacheprovider ;;
+    *) echo "unknown step $s"; exit 2 ;;
+  esac
+done
+bundle
