@@ -21,15 +21,28 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import ml_collections
+from flax import traverse_util
 
 from wavelet_jax import losses
 from wavelet_jax.models.act import ACT, ACTConfig
 from wavelet_jax.models.common import trainable_mask
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
 
-__all__ = ["PolicyDef", "WaveletPolicyDef", "ACTPolicyDef", "POLICIES", "build_policy", "model_config_from"]
+__all__ = ["attention_key_bias", "PolicyDef", "WaveletPolicyDef", "ACTPolicyDef", "POLICIES", "build_policy", "model_config_from"]
 
 FROZEN_COLLECTIONS = ("batch_stats",)
+
+
+def attention_key_bias(path: tuple) -> bool:
+    """True for the bias of an attention key projection (a parameter path ending in key/bias).
+
+    Softmax is shift-invariant, and the key bias adds the same q.b to every logit of a query, so
+    its gradient is exactly zero; what autodiff returns is rounding noise (~1e-9). Adam divides by
+    the noise's own magnitude and would turn it into steps of the full learning rate, in directions
+    that change with the summation order (vmapped seeds, devices). Training keeps these biases at
+    their initial zeros, which is what exact arithmetic gives.
+    """
+    return len(path) >= 2 and path[-2] == "key" and path[-1] == "bias"
 
 
 def model_config_from(config: ml_collections.ConfigDict) -> dict[str, Any]:
@@ -69,8 +82,9 @@ class PolicyDef:
 
     def trainable(self, variables) -> Any:
         """A bool pytree over ``variables["params"]``: False for parameters that must not change
-        (frozen-BatchNorm scale/bias)."""
-        return trainable_mask(variables)
+        (frozen-BatchNorm scale/bias) and for the attention key biases (see ``attention_key_bias``)."""
+        mask = traverse_util.flatten_dict(dict(trainable_mask(variables)))
+        return traverse_util.unflatten_dict({k: v and not attention_key_bias(k) for k, v in mask.items()})
 
     def variables(self, params, consts) -> dict:
         out = {"params": params}
