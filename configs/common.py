@@ -198,6 +198,7 @@ def run_config(task: str) -> ml_collections.ConfigDict:
         dict(enabled=False, coordinator_address="", num_processes=-1, process_id=-1)
     )
     c.progress = True
+    c.max_train_seconds = 0.0  # wall-clock budget of one command (0 = none); the next resumes
     c.debug_nan_at_step = -1  # fault injection for tests: poison the loss at this step
     return c
 

@@ -69,6 +69,19 @@ def test_two_seeds_vmapped_equal_two_single_runs(data_dir, tmp_path):
             np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
 
+def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_path):
+    # max_train_seconds ends a command at a checkpoint; the same command again finishes the run
+    # and lands on the parameters of an uninterrupted one (run_s2: the same config, 12 steps).
+    wd = tmp_path / "limited"
+    first = train_and_evaluate(tiny_config(data_dir, num_seeds=2, max_train_seconds=1e-6), wd)
+    assert first["steps"] == 1 and first["complete"] is False
+    assert [p.name for p in (wd / "checkpoints").iterdir() if p.name.isdigit()] == ["1"]
+    second = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
+    assert second["steps"] == 12 and second["complete"] is True
+    for a, b in zip(_leaves(final_params(run_s2[0])), _leaves(final_params(wd))):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_seeds_differ(run_s2):
     p = final_params(run_s2[0])
     a, b = _leaves(jax.tree.map(lambda x: x[0], p)), _leaves(jax.tree.map(lambda x: x[1], p))

@@ -355,6 +355,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 disable=jax.process_index() != 0 or not config.get("progress", True), dynamic_ncols=True)
     step = start_step
     evaluator = None
+    # A wall-clock budget for this command (0 = none): the run stops at the first step past it
+    # as at a boundary (validate, checkpoint) and the next command resumes it.
+    time_limit = float(config.get("max_train_seconds", 0) or 0)
+    t_loop = time.time()
+    stopped_early = False
     try:
         while step < num_steps:
             if on_device:
@@ -364,7 +369,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             step += 1
             pending.append((step, m))
             pbar.update(1)
-            boundary = step == num_steps
+            stopped_early = time_limit > 0 and step < num_steps and time.time() - t_loop >= time_limit
+            boundary = step == num_steps or stopped_early
             do_val = val_every > 0 and (step % val_every == 0 or boundary)
             do_ckpt = (ckpt_every > 0 and step % ckpt_every == 0) or boundary
             do_eval = eval_every > 0 and (step % eval_every == 0 or boundary)
@@ -385,7 +391,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if do_ckpt:
                 save_latest(step)
                 last_saved = step
-        ft.finish(step, state, writer, stats)
+            if stopped_early:
+                print(f"stopping at step {step} of {num_steps}: max_train_seconds={time_limit:g} reached; "
+                      f"the same command resumes from {workdir / 'checkpoints'}", flush=True)
+                break
+        if not stopped_early:
+            ft.finish(step, state, writer, stats)
     finally:
         pbar.close()
         mngr.wait_until_finished()
@@ -401,6 +412,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         "best_val_l1": _host(state.best_val).tolist(),
         "best_step": _host(state.best_step).tolist(),
         "wall_time_s": time.time() - t_start,
+        "complete": step >= num_steps,
     }
     if jax.process_index() == 0:
         write_json_atomic(workdir / "summary.json", summary)
