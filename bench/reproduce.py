@@ -1,0 +1,218 @@
+"""From nothing to the paper's simulation table: record, train seed-parallel, evaluate, tabulate.
+
+    # one GPU, Wavelet Policy and ACT on the same demonstrations
+    python bench/reproduce.py --tasks transfer_cube,insertion --methods wavelet,act --seeds 3 \\
+        --steps 3000 --image 240x320 --out runs/reproduce
+    # a CPU smoke run of the whole pipeline (tiny models, minutes)
+    python bench/reproduce.py --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
+
+Per task: the scripted demonstrations are recorded once (``envs.record.record_dataset``, batched on
+the default device) and shared by every method; per method: ``train_and_evaluate`` trains all seeds
+in one vmapped run (``config.num_seeds``) with batches sampled from accelerator memory
+(``data.loader=device``, see docs/benchmarks.md for why), then ``evaluate_workdir`` runs every seed
+on the same ``--eval-episodes`` test episodes. Every phase is timed. Re-running the same command
+resumes: existing demonstrations are completed rather than re-recorded, training resumes from the
+workdir's latest checkpoint, and an evaluation is redone only if its checkpoint step changed.
+
+Writes ``<out>/reproduce.json`` (per task, method and stage: mean and std over seeds, the paper's
+numbers, phase wall times, the machine, the exact settings) and ``<out>/reproduce.md`` after every
+phase, so a run stopped at a time limit keeps what it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench.common import machine  # noqa: E402
+
+TASKS = ("transfer_cube", "insertion", "transfer_plus", "stack_two_blocks")
+METHODS = ("wavelet", "act")
+
+# The paper's Table (success %, mean over 10 seeds) for the two methods reproduced here.
+PAPER = {
+    "wavelet": {
+        "transfer_cube": (99.5, 98.3, 97.1), "insertion": (89.5, 88.4, 82.2),
+        "transfer_plus": (81.8, 72.4, 72.4), "stack_two_blocks": (92.4, 74.3, 68.4),
+    },
+    "act": {
+        "transfer_cube": (98.4, 96.2, 94.8), "insertion": (81.3, 73.5, 68.1),
+        "transfer_plus": (66.7, 57.5, 57.5), "stack_two_blocks": (85.8, 67.3, 50.4),
+    },
+}
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must be HxW, e.g. 240x320; got {text!r}") from None
+    return h, w
+
+
+def _list(choices):
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"unknown {bad or text!r}; choose from {','.join(choices)}")
+        return items
+
+    return parse
+
+
+def run_config(task: str, method: str, args):
+    """The run config of one (task, method): the paper's settings, resized by the arguments."""
+    from configs import common
+
+    variants = [v for v in ("act" if method == "act" else "", "smoke" if args.smoke else "") if v]
+    c = common.get_config(task, ",".join(variants))
+    if args.image is not None:
+        c.image_size = tuple(args.image)
+    c.num_seeds = args.seeds
+    c.seed = args.seed
+    if args.steps is not None:
+        c.num_steps = args.steps
+    c.data.episodes = args.episodes
+    c.data.dir = str(Path(args.out) / "data" / task)
+    c.data.record_batch = args.record_batch
+    c.data.loader = args.loader
+    c.eval.every = 0
+    c.max_train_seconds = float(args.max_train_seconds)
+    c.eval.episodes = args.eval_episodes
+    c.eval.batch_size = min(args.eval_batch, args.eval_episodes)
+    steps = int(c.num_steps)
+    c.val_every = max(1, min(int(c.val_every), steps // 5 or 1))
+    c.checkpoint_every = max(1, min(int(c.checkpoint_every), steps // 5 or 1))
+    c.log_every = max(1, min(int(c.log_every), steps // 20 or 1))
+    for item in args.set:
+        k, _, v = item.partition("=")
+        common._set_path(c, k.strip(), v.strip())
+    return c
+
+
+def _write(out: Path, results: dict) -> None:
+    from wavelet_jax.evaluation.report import write_json
+
+    write_json(out / "reproduce.json", results)
+    tmp = out / ".reproduce.md.tmp"
+    tmp.write_text(markdown(results))
+    os.replace(tmp, out / "reproduce.md")
+
+
+def markdown(results: dict) -> str:
+    lines = [
+        f"Machine: {results['machine'].get('device')} ({results['machine'].get('backend')}), "
+        f"jax {results['machine'].get('jax')}; settings: {json.dumps(results['settings'])}",
+        "",
+        "| task | method | seeds | steps | stage | ours, % (mean +- std over seeds) | paper, % |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task, per_method in results["tasks"].items():
+        for method, r in per_method.items():
+            if not isinstance(r, dict) or "stages" not in r:
+                continue
+            paper = PAPER.get(method, {}).get(task, ())
+            for j, (name, st) in enumerate(r["stages"].items()):
+                p = f"{paper[j]:.1f}" if j < len(paper) else "-"
+                lines.append(
+                    f"| {task} | {method} | {r['seeds']} | {r['steps']} | {name} | "
+                    f"{st['mean']:.1f} +- {st['std']:.1f} | {p} |"
+                )
+    lines += ["", "Wall time per phase (s):", "", "| task | phase | seconds |", "|---|---|---|"]
+    for task, phases in results["wall_time_s"].items():
+        for phase, s in phases.items():
+            lines.append(f"| {task} | {phase} | {s:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", type=_list(TASKS), default=["transfer_cube", "insertion"])
+    p.add_argument("--methods", type=_list(METHODS), default=list(METHODS))
+    p.add_argument("--seeds", type=int, default=3, help="seeds per method, trained in one vmapped run")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's, 100k)")
+    p.add_argument("--image", type=_size, default=None, help="camera image HxW (default: the config's; paper: 480x640)")
+    p.add_argument("--episodes", type=int, default=50, help="demonstration episodes per task (paper: 50)")
+    p.add_argument("--record-batch", type=int, default=50, help="episodes simulated at once while recording")
+    p.add_argument("--eval-episodes", type=int, default=100, help="test episodes per seed")
+    p.add_argument("--eval-batch", type=int, default=100, help="test episodes simulated at once")
+    p.add_argument("--checkpoint", default="best", help="checkpoint evaluated: best | latest | STEP")
+    p.add_argument("--loader", choices=("device", "grain"), default="device")
+    p.add_argument("--max-train-seconds", type=float, default=0.0,
+                   help="wall-clock budget of each training run in this command (0 = none); the same "
+                        "command again resumes the runs from their checkpoints")
+    p.add_argument("--smoke", action="store_true", help="tiny models and short episodes (a CPU check)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="further config overrides for every run, e.g. --set optim.lr=3e-4")
+    p.add_argument("--out", default="runs/reproduce", help="root of data, workdirs and the tables")
+    args = p.parse_args(argv)
+    for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.steps is not None and args.steps < 1:
+        p.error(f"--steps must be >= 1, got {args.steps}")
+
+    from envs.record import record_dataset
+    from wavelet_jax.evaluation.evaluate import evaluate_workdir
+    from wavelet_jax.train import train_and_evaluate
+    from wavelet_jax.train.config import check_config
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    configs = {(t, m): run_config(t, m, args) for t in args.tasks for m in args.methods}
+    for c in configs.values():
+        check_config(c)  # every config error before any work
+    previous = {}
+    if (out / "reproduce.json").exists():
+        previous = json.loads((out / "reproduce.json").read_text())
+    results = {
+        "benchmark": "reproduce",
+        "machine": machine(),
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
+        "tasks": previous.get("tasks", {}),
+        "wall_time_s": previous.get("wall_time_s", {}),
+        "scripted_success_rate": previous.get("scripted_success_rate", {}),
+    }
+    for task in args.tasks:
+        times = results["wall_time_s"].setdefault(task, {})
+        c0 = configs[(task, args.methods[0])]
+        t0 = time.time()
+        rec = record_dataset(
+            task=task, out=c0.data.dir, episodes=int(c0.data.episodes), seed=int(c0.data.get("seed", 0)),
+            image_size=tuple(c0.image_size), cameras=tuple(c0.cameras), batch_size=args.record_batch, resume=True,
+        )
+        times["record"] = times.get("record", 0.0) + time.time() - t0
+        results["tasks"].setdefault(task, {})
+        results["scripted_success_rate"][task] = rec.get("success_rate")
+        _write(out, results)
+        for method in args.methods:
+            c = configs[(task, method)]
+            wd = out / "runs" / f"{task}_{method}"
+            t0 = time.time()
+            summary = train_and_evaluate(c, wd)
+            times[f"train_{method}"] = times.get(f"train_{method}", 0.0) + time.time() - t0
+            t0 = time.time()
+            ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
+                                  batch_size=min(args.eval_batch, args.eval_episodes), video=2)
+            times[f"eval_{method}"] = time.time() - t0
+            results["tasks"][task][method] = {
+                "seeds": int(c.num_seeds), "steps": summary["steps"], "target_steps": int(c.num_steps),
+                "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],
+                "checkpoint_step": ev.get("step"), "stages": ev["table"]["stages"],
+                "workdir": str(wd),
+            }
+            _write(out, results)
+            print(markdown(results), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
