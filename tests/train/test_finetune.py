@@ -131,6 +131,42 @@ def test_decoder_layout_matches_each_model(arg, decoder, names):
         assert sq["delta_subband"].shape == (4,)
 
 
+def test_subband_names_follow_the_models_decoders():
+    """Entry r of the SE2MD parameter axis decodes subband names[r]: moving only the D1 slice of
+    the decoder parameters changes only the decoded finest band (H / 2 steps) and gives R_fine = 1;
+    moving only the A3 slice changes only the coarsest approximation and gives R_fine = 0."""
+    c = common.get_config("transfer_plus", "smoke,no_wpm")
+    layout = finetune.decoder_layout(c)
+    pdef = build_policy(c)
+    H, d = int(c.horizon), int(c.model.d_model)
+    lengths = pdef.cfg.band_lengths
+    assert list(lengths) == [H // 8, H // 8, H // 4, H // 2]  # [A3, D3, D2, D1]
+    z = jax.random.normal(jax.random.key(1), (2, H, d))
+    h_t = jax.random.normal(jax.random.key(2), (2, 5, d))
+    # Only the decoding path's parameters (the real modules, the rest of the model left out).
+    params = pdef.module.init(jax.random.key(0), z, h_t, True, method="_decode")["params"]
+    decode = jax.jit(lambda p: pdef.module.apply({"params": p}, z, h_t, True, method="_decode",
+                                                 mutable=["intermediates"])[1]["intermediates"]["decoded_subbands"][0])
+    before = decode(params)
+
+    def moved(r):
+        out = dict(params)
+        for key in layout.subbands:
+            out[key] = jax.tree.map(lambda x: x.at[r].add(0.05), params[key])
+        return out
+
+    for name, want_r_fine in (("D1", 1.0), ("A3", 0.0), ("D2", 1.0), ("D3", 0.0)):
+        r = layout.names.index(name)
+        p = moved(r)
+        after = decode(p)
+        changed = [not np.allclose(a, b, atol=1e-7) for a, b in zip(before, after)]
+        assert changed == [i == r for i in range(len(lengths))], (name, changed)
+        assert after[r].shape[1] == {"A3": H // 8, "D3": H // 8, "D2": H // 4, "D1": H // 2}[name]
+        rows = finetune.summarize(jax.tree.map(lambda x: x[None], finetune.update_sq_norms(p, params, layout)), layout)
+        assert rows[0]["r_fine"] == pytest.approx(want_r_fine)
+        assert rows[0]["subband_share"][name] == pytest.approx(1.0)
+
+
 def test_finetune_variant_and_method_labels():
     c = common.get_config("transfer_plus", "smoke,finetune")
     assert c.finetune.from_workdir == "runs/transfer_cube" and c.finetune.checkpoint == "best"
@@ -278,7 +314,8 @@ def test_rerun_evaluates_success_at_the_end(tuned, source, data_dir, monkeypatch
     for a, b in zip(seen["params"], _np(load_policy(wd, "latest").variables["params"])):
         np.testing.assert_array_equal(a, b)  # the final parameters were evaluated
     rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
-    assert [r["final_success"] for r in rows if r["split"] == "finetune_final"][-1] == [0.0, 50.0]
+    finals = [r for r in rows if r["split"] == "finetune_final"]
+    assert "final_success" not in finals[0] and finals[-1]["final_success"] == [0.0, 50.0]
 
 
 @pytest.mark.parametrize(
