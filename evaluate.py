@@ -4,7 +4,7 @@
       [--checkpoint best|latest|STEP] [--table-color white] [--wpm-occlusion 0.06:0.10]
       [--video 4] [--out DIR]
   python evaluate.py --sweep 'runs/*' [--out runs/sweep]
-  python evaluate.py --policy scripted --task insertion [--episodes 100]
+  python evaluate.py --policy scripted --task insertion [--episodes 100] [--cameras none] [--recorder_seed 0]
 
 Writes eval.json, eval.md (per-stage success: mean +- std over seeds, 95% Wilson intervals),
 success.png and videos/episode_<i>.mp4 (with the reached stage overlaid) to --out (default
@@ -31,6 +31,11 @@ flags.DEFINE_string("out", None, "Output directory.")
 flags.DEFINE_integer("batch_size", None, "Episodes simulated at once (default: the run config's eval.batch_size).")
 flags.DEFINE_integer("eval_seed", None, "Seed of the test-episode spawns (default: the run config's eval.seed).")
 flags.DEFINE_string("image", "120x160", "Image size HxW for --policy scripted.")
+flags.DEFINE_list("cameras", None, "Cameras: checked against the workdir's; for --policy scripted the cameras "
+                  "rendered (none: physics only, no video).")
+flags.DEFINE_integer("episode_length", None, "Control steps per test episode (default: the run's, else the task's).")
+flags.DEFINE_integer("recorder_seed", None, "--policy scripted: run the recorder's attempts of this seed "
+                     "(envs.record) instead of the --eval_seed test episodes.")
 FLAGS = flags.FLAGS
 
 
@@ -44,8 +49,11 @@ def main(argv):
             if not FLAGS.task:
                 raise EvaluationError("--policy scripted needs --task")
             h, w = (int(v) for v in FLAGS.image.lower().split("x"))
-            r = evaluate_scripted(FLAGS.task, episodes=FLAGS.episodes, image_size=(h, w), video=FLAGS.video,
-                                  out=FLAGS.out, table_color=FLAGS.table_color,
+            cams = ("top",) if FLAGS.cameras is None else tuple(c for c in FLAGS.cameras if c != "none")
+            r = evaluate_scripted(FLAGS.task, episodes=FLAGS.episodes, image_size=(h, w), cameras=cams,
+                                  video=FLAGS.video, out=FLAGS.out, table_color=FLAGS.table_color,
+                                  batch_size=FLAGS.batch_size or 50, episode_length=FLAGS.episode_length,
+                                  recorder_seed=FLAGS.recorder_seed,
                                   eval_seed=10_000 if FLAGS.eval_seed is None else FLAGS.eval_seed)
         elif FLAGS.sweep:
             r = sweep(FLAGS.sweep, out=FLAGS.out or "runs/sweep", episodes=FLAGS.episodes, seeds=FLAGS.seeds,
@@ -56,7 +64,8 @@ def main(argv):
         elif FLAGS.workdir:
             r = evaluate_workdir(FLAGS.workdir, episodes=FLAGS.episodes, seeds=FLAGS.seeds, checkpoint=FLAGS.checkpoint,
                                  table_color=FLAGS.table_color, wpm_occlusion=FLAGS.wpm_occlusion, video=FLAGS.video,
-                                 out=FLAGS.out, batch_size=FLAGS.batch_size, task=FLAGS.task, eval_seed=FLAGS.eval_seed)
+                                 out=FLAGS.out, batch_size=FLAGS.batch_size, task=FLAGS.task, eval_seed=FLAGS.eval_seed,
+                                 cameras=FLAGS.cameras, episode_length=FLAGS.episode_length)
         else:
             raise EvaluationError("give --workdir, --sweep or --policy scripted --task T")
     except EvaluationError as e:

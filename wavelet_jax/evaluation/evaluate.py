@@ -32,26 +32,42 @@ class EvaluationError(ValueError):
     """Bad evaluation input; raised before any work starts."""
 
 
-TABLE_COLORS = ("default", "black", "purple", "white")
+def _table_colors() -> tuple[str, ...]:
+    from envs import scene
+
+    return tuple(scene.TABLE_COLORS)
 
 
-def parse_occlusion(text: str | None) -> tuple[float, float] | None:
-    """"0.06:0.10" -> (0.06, 0.10); a single number means a fixed fraction."""
-    if text in (None, ""):
+def parse_occlusion(text) -> tuple[float, float] | None:
+    """"0.06:0.10" -> (0.06, 0.10); a single number means a fixed fraction; a (lo, hi) pair is
+    checked the same way."""
+    if text is None or (isinstance(text, str) and text.strip() == ""):
         return None
+    if isinstance(text, (tuple, list)):
+        if len(text) != 2:
+            raise EvaluationError(f"--wpm-occlusion {tuple(text)!r}: expected a (LO, HI) pair of area fractions")
+        raw = list(text)
+        shown = repr(tuple(text))
+    else:
+        raw = str(text).split(":")
+        shown = repr(text)
     try:
-        parts = [float(p) for p in str(text).split(":")]
-    except ValueError:
-        raise EvaluationError(f"--wpm-occlusion {text!r}: expected LO:HI fractions, e.g. 0.06:0.10") from None
-    lo, hi = (parts[0], parts[0]) if len(parts) == 1 else parts[:2]
-    if len(parts) > 2 or not (0.0 <= lo <= hi <= 1.0):
-        raise EvaluationError(f"--wpm-occlusion {text!r}: need 0 <= LO <= HI <= 1 (area fractions of the background image)")
+        parts = [float(p) for p in raw]
+    except (TypeError, ValueError):
+        raise EvaluationError(f"--wpm-occlusion {shown}: expected LO:HI fractions, e.g. 0.06:0.10") from None
+    if len(parts) > 2:
+        raise EvaluationError(f"--wpm-occlusion {shown}: expected LO:HI fractions, e.g. 0.06:0.10")
+    lo, hi = (parts[0], parts[0]) if len(parts) == 1 else parts
+    if not (0.0 <= lo <= hi <= 1.0):
+        raise EvaluationError(
+            f"--wpm-occlusion {shown}: need 0 <= LO <= HI <= 1 (area fractions of the background image)"
+        )
     return lo, hi
 
 
 def _check_color(color: str | None) -> None:
-    if color is not None and color not in TABLE_COLORS:
-        raise EvaluationError(f"--table-color {color!r} is not one of {TABLE_COLORS}")
+    if color is not None and color not in _table_colors():
+        raise EvaluationError(f"--table-color {color!r} is not one of {_table_colors()}")
 
 
 def execution_of(config) -> Execution:
@@ -63,15 +79,20 @@ def execution_of(config) -> Execution:
 def parse_seeds(seeds: str | Sequence[int] | None, available: int) -> list[int] | None:
     if seeds in (None, "all"):
         return None
-    idx = [int(s) for s in seeds.split(",")] if isinstance(seeds, str) else [int(s) for s in seeds]
+    try:
+        idx = [int(s) for s in seeds.split(",")] if isinstance(seeds, str) else [int(s) for s in seeds]
+    except (TypeError, ValueError):
+        raise EvaluationError(f"--seeds {seeds!r}: expected 'all' or comma-separated seed indices, e.g. 0,3") from None
     for i in idx:
         if not 0 <= i < available:
             raise EvaluationError(f"--seeds {seeds}: seed index {i} out of range (the run trained {available} seeds)")
     return idx
 
 
-def _env_overrides(config, table_color, occlusion) -> dict:
+def _env_overrides(config, table_color, occlusion, episode_length=None) -> dict:
     env_cfg = dict(config.get("env", {}).to_dict()) if "env" in config else {}
+    if episode_length is not None:
+        env_cfg["episode_length"] = int(episode_length)
     if table_color is not None:
         env_cfg["table_color"] = table_color
     if occlusion is not None:
@@ -113,15 +134,24 @@ def evaluate_workdir(
     task: str | None = None,
     cameras: Sequence[str] | None = None,
     eval_seed: int | None = None,
+    episode_length: int | None = None,
     progress: bool = True,
 ) -> dict:
-    """Evaluates each selected seed of a workdir on the same ``episodes`` test episodes."""
+    """Evaluates each selected seed of a workdir on the same ``episodes`` test episodes.
+
+    ``episode_length``: control steps per test episode (default: the run config's ``env``, else
+    the task's own length). Raises ``EvaluationError`` for bad input before any simulation.
+    """
     from wavelet_jax.train import checkpoint as ckpt
 
     _check_color(table_color)
-    occlusion = parse_occlusion(wpm_occlusion) if not isinstance(wpm_occlusion, tuple) else wpm_occlusion
+    occlusion = parse_occlusion(wpm_occlusion)
     if episodes < 1:
         raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
+    if episode_length is not None and int(episode_length) < 1:
+        raise EvaluationError(f"--episode_length must be >= 1, got {episode_length}")
+    if video < 0:
+        raise EvaluationError(f"--video must be >= 0, got {video}")
     workdir = Path(workdir)
     try:
         meta = ckpt.load_meta(workdir)
@@ -130,6 +160,10 @@ def evaluate_workdir(
     import ml_collections
 
     config = ml_collections.ConfigDict(meta["config"])
+    import envs
+
+    if config.get("task") not in envs.TASKS:
+        raise EvaluationError(f"{workdir / 'config.json'}: unknown task {config.get('task')!r}; known: {tuple(envs.TASKS)}")
     if task is not None and task != config.task:
         raise EvaluationError(f"{workdir} holds a '{config.task}' policy; it cannot be evaluated on task '{task}'")
     if cameras is not None and tuple(cameras) != tuple(config.cameras):
@@ -142,10 +176,8 @@ def evaluate_workdir(
     except ckpt.CheckpointError as e:
         raise EvaluationError(str(e)) from None
 
-    import envs
-
     env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
-                    **_env_overrides(config, table_color, occlusion))
+                    **_env_overrides(config, table_color, occlusion, episode_length))
     ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
     execution = execution_of(config)
     bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
@@ -175,22 +207,45 @@ def evaluate_workdir(
 
 
 def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), cameras=("top",), video: int = 0,
-                      out=None, batch_size: int = 50, eval_seed: int = 10_000, table_color=None, progress=True) -> dict:
-    """The scripted policy through the same harness (the upper bound)."""
-    _check_color(table_color)
+                      out=None, batch_size: int = 50, eval_seed: int = 10_000, table_color=None,
+                      episode_length: int | None = None, recorder_seed: int | None = None, progress=True) -> dict:
+    """The scripted policy through the same harness (the upper bound).
+
+    ``cameras=()`` runs physics only (no images, no video). ``recorder_seed``: run the recorder's
+    attempts 0 .. episodes-1 of that seed (``envs.record.attempt_key``) instead of the test
+    episodes of ``eval_seed``, so the rates compare episode by episode with the recorder's.
+    """
     import envs
     from envs import scripted
 
+    _check_color(table_color)
+    if task not in envs.TASKS:
+        raise EvaluationError(f"--task {task!r} is not one of {tuple(envs.TASKS)}")
+    if episodes < 1:
+        raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
+    if video and not cameras:
+        raise EvaluationError("--video needs rendering (at least one camera)")
     overrides = {"table_color": table_color} if table_color else {}
-    env = envs.make(task, image_size=tuple(image_size), cameras=tuple(cameras), **overrides)
+    if episode_length is not None:
+        overrides["episode_length"] = int(episode_length)
+    env = envs.make(task, image_size=tuple(image_size), cameras=tuple(cameras), render=bool(cameras), **overrides)
     ctrl = scripted.ScriptedController(env)
-    rollout = make_rollout(env, ctrl, Execution("chunk", chunk_steps=1), video_episodes=min(video, batch_size))
+    bs = min(batch_size, episodes)
+    rollout = make_rollout(env, ctrl, Execution("chunk", chunk_steps=1), video_episodes=min(video, bs))
+    keys = None
+    if recorder_seed is not None:
+        from envs import record
+
+        keys = record._attempt_keys(int(recorder_seed), 0, episodes)
     bar = tqdm(total=episodes, desc=f"eval scripted {task}", unit="ep", disable=not progress)
     t0 = time.time()
-    res = run_episodes(rollout, None, episodes, min(batch_size, episodes), eval_seed, progress=bar)
+    res = run_episodes(rollout, None, episodes, bs, eval_seed, progress=bar, keys=keys)
     bar.close()
     table = report.stage_table([res["stages"]], env.stage_names)
     extra = {"task": task, "method": "scripted", "episodes": episodes, "eval_seed": eval_seed,
+             "recorder_seed": recorder_seed, "episode_length": env.episode_length,
+             "image_size": list(image_size) if cameras else None, "cameras": list(cameras),
+             "failures": [int(i) for i in np.flatnonzero(~res["stages"].all(axis=1))],
              "wall_time_s": time.time() - t0, "device": jax.devices()[0].device_kind}
     out = Path(out) if out is not None else Path("runs") / f"scripted_{task}" / "eval"
     return _write_outputs(out, f"scripted / {task}", table, extra, res.get("frames"), res.get("stage_curve"),

@@ -144,10 +144,13 @@ def episode_keys(seed: int, n: int) -> jax.Array:
     return jax.random.split(jax.random.key(int(seed)), n)
 
 
-def run_episodes(rollout, params, num_episodes: int, batch_size: int, seed: int, progress=None) -> dict:
+def run_episodes(rollout, params, num_episodes: int, batch_size: int, seed: int, progress=None, keys=None) -> dict:
     """Runs ``num_episodes`` in chunks of ``batch_size`` (the last chunk padded and trimmed, so one
-    compiled program serves every chunk) -> numpy results concatenated over episodes."""
-    keys = episode_keys(seed, num_episodes)
+    compiled program serves every chunk) -> numpy results concatenated over episodes. ``keys``
+    (reset keys [num_episodes]) replaces the test episodes of ``seed``."""
+    keys = episode_keys(seed, num_episodes) if keys is None else keys
+    if keys.shape[0] != num_episodes:
+        raise ValueError(f"run_episodes: {keys.shape[0]} keys for {num_episodes} episodes")
     n_chunks = math.ceil(num_episodes / batch_size)
     outs = []
     for c in range(n_chunks):

@@ -113,6 +113,26 @@ class LoadedPolicy:
         return jax.tree.map(lambda x: x[i], self.variables)
 
 
+# Fields of a run config that a checkpoint must share with its workdir's config.json to be
+# evaluated as that run (another task, camera set, image size or method cannot be).
+_RUN_FIELDS = ("task", "cameras", "image_size", "policy", "horizon")
+
+
+def _check_same_run(config, ck_meta: dict, where: Path, workdir: Path) -> None:
+    ck_config = ck_meta.get("config") or {}
+    for key in _RUN_FIELDS:
+        if key not in ck_config or key not in config:
+            continue
+        ours, theirs = config[key], ck_config[key]
+        if isinstance(ours, (list, tuple)):
+            ours, theirs = list(ours), list(theirs) if isinstance(theirs, (list, tuple)) else theirs
+        if ours != theirs:
+            raise CheckpointError(
+                f"checkpoint {where} was trained with {key} = {theirs!r}, but {workdir / 'config.json'} "
+                f"says {key} = {ours!r}: it is a checkpoint of another run"
+            )
+
+
 def load_policy(
     workdir: str | os.PathLike, checkpoint: str | int = "best", seeds: Sequence[int] | None = None
 ) -> LoadedPolicy:
@@ -167,6 +187,7 @@ def load_policy(
             step, out = steps, restore(steps)
         state, ck_meta = out["state"], out["meta"]
         tree = {"params": state["params"], "consts": state["consts"]}
+    _check_same_run(config, ck_meta, Path(mngr.directory) / str(step), workdir)
     stats = NormStats.from_dict(ck_meta["stats"])
     sel = lambda x: np.asarray(x)[np.asarray(index)]  # noqa: E731
     params = jax.tree.map(sel, tree["params"])
