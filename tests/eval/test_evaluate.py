@@ -1,0 +1,257 @@
+"""evaluate.py acceptance: end-to-end evaluation of a smoke-trained workdir, the World Prior Memory
+computed once per episode (jaxpr), clear errors for bad input, and the scripted policy through
+the harness reproducing the recorder's per-attempt success."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from tests.eval.conftest import EPISODE_LENGTH
+from wavelet_jax.evaluation import harness
+from wavelet_jax.evaluation.evaluate import EvaluationError, evaluate_workdir, parse_occlusion
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+# --------------------------------------------------------------------------------------------------
+# a. End to end.
+
+
+def test_evaluate_workdir_end_to_end(smoke_workdir, tmp_path):
+    out = tmp_path / "eval"
+    t0 = time.perf_counter()
+    # 8 episodes in chunks of 3 (the last chunk padded), videos of the first 2.
+    r = evaluate_workdir(smoke_workdir, episodes=8, checkpoint="latest", video=2, out=out, batch_size=3,
+                         progress=False)
+    elapsed = time.perf_counter() - t0
+    print(f"evaluate_workdir: 8 episodes x {EPISODE_LENGTH} steps in {elapsed:.1f} s (compile included)")
+
+    saved = json.loads((out / "eval.json").read_text())
+    assert saved["task"] == "transfer_cube" and saved["method"] == "wavelet"
+    assert saved["episodes"] == 8 and saved["seeds"] == [0] and saved["step"] == 4
+    assert saved["checkpoint"] == "latest"
+    assert saved["execution"]["mode"] == "ensemble" and saved["execution"]["k"] == pytest.approx(0.01)
+    table = saved["table"]
+    assert table["num_seeds"] == 1 and table["episodes_per_seed"] == [8]
+    assert list(table["stages"]) == ["Touch", "Lift", "Transfer"]
+    for name, st in table["stages"].items():
+        assert set(st) >= {"mean", "std", "per_seed", "ci95", "successes", "episodes"}, name
+        assert st["episodes"] == 8 and 0 <= st["successes"] <= 8
+        assert st["mean"] == pytest.approx(100.0 * st["successes"] / 8)
+        assert st["std"] == 0.0 and st["per_seed"] == [st["mean"]]
+        lo, hi = st["ci95"]
+        assert 0.0 <= lo <= st["mean"] <= hi <= 100.0 and hi - lo > 20.0  # 8 episodes: a wide interval
+    # Stages are latched in order: a later stage never succeeds more often than an earlier one.
+    s = [table["stages"][n]["successes"] for n in ("Touch", "Lift", "Transfer")]
+    assert s[0] >= s[1] >= s[2]
+    assert r["table"] == table
+
+    md = (out / "eval.md").read_text()
+    assert "Touch" in md and "95% CI" in md
+    png = out / "success.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    import imageio.v3 as iio
+
+    assert len(saved["videos"]) == 2
+    for v in saved["videos"]:
+        frames = iio.imread(v["path"], index=None)  # decodes the whole MP4
+        assert frames.shape == (EPISODE_LENGTH, 64, 64, 3), frames.shape
+        assert v["frames"] == EPISODE_LENGTH
+        assert frames.std() > 1.0  # a scene, not a blank picture
+
+
+# --------------------------------------------------------------------------------------------------
+# b. The background encoder runs once per episode.
+
+
+def _sub_jaxprs(eqn):
+    for v in eqn.params.values():
+        for x in v if isinstance(v, (tuple, list)) else (v,):
+            if hasattr(x, "eqns"):
+                yield x
+            elif hasattr(getattr(x, "jaxpr", None), "eqns"):
+                yield x.jaxpr
+
+
+def grouped_convs(jaxpr, time_scan_lengths) -> dict:
+    """Counts grouped convolutions (feature_group_count > 1: EfficientNet's depthwise layers; the
+    ResNet18 trunk has none) inside and outside the rollout's time loop, i.e. the scans at the top
+    of the rollout (not nested in another scan) whose length is in ``time_scan_lengths``."""
+    counts = {"inside": 0, "outside": 0, "time_scans": 0}
+
+    def walk(jx, inside, in_scan):
+        for eqn in jx.eqns:
+            name = eqn.primitive.name
+            if name == "conv_general_dilated" and eqn.params["feature_group_count"] > 1:
+                counts["inside" if inside else "outside"] += 1
+            is_scan = name == "scan"
+            is_time = is_scan and not in_scan and eqn.params["length"] in time_scan_lengths
+            counts["time_scans"] += int(is_time)
+            for sub in _sub_jaxprs(eqn):
+                walk(sub, inside or is_time, in_scan or is_scan)
+
+    walk(jaxpr.jaxpr, False, False)
+    return counts
+
+
+class _MemoryEveryStep(harness.PolicyController):
+    """A controller that recomputes the World Prior Memory at every query (what the harness must not do)."""
+
+    def start(self, variables, states):
+        return None
+
+    def query(self, variables, memory, states, t):
+        return super().query(variables, super().start(variables, states), states, t)
+
+
+@pytest.mark.parametrize("mode", ["ensemble", "chunk"])
+def test_background_encoder_runs_once_per_episode(smoke_workdir, mode):
+    import envs
+    from wavelet_jax.train.checkpoint import load_policy
+
+    pol = load_policy(smoke_workdir, "latest")
+    cfg = pol.config
+    env = envs.make(cfg.task, image_size=tuple(cfg.image_size), cameras=tuple(cfg.cameras))
+    T, n_exec = 7, 2
+    execution = harness.Execution(mode, chunk_steps=n_exec)
+    lengths = {T} if mode == "ensemble" else {-(-T // n_exec)}
+    keys = harness.episode_keys(0, 2)
+    variables = pol.seed_variables(0)
+
+    def counts(controller_cls):
+        ctrl = controller_cls(pol.pdef, pol.stats, tuple(cfg.cameras))
+        rollout = harness.make_rollout(env, ctrl, execution, num_steps=T)
+        return grouped_convs(jax.make_jaxpr(rollout)(variables, keys), lengths)
+
+    good = counts(harness.PolicyController)
+    assert good["time_scans"] == 1, good
+    assert good["outside"] > 0, good  # the EfficientNet runs, at reset
+    assert good["inside"] == 0, good  # and never inside the per-step body
+    if mode == "ensemble":  # the same check catches an encoder inside the loop
+        bad = counts(_MemoryEveryStep)
+        assert bad["time_scans"] == 1 and bad["inside"] > 0, bad
+
+
+# --------------------------------------------------------------------------------------------------
+# c. Bad input: a clear error before any work.
+
+
+def _copy_workdir(src: Path, dst: Path, edit=None) -> Path:
+    shutil.copytree(src, dst)
+    if edit is not None:
+        path = dst / "config.json"
+        meta = json.loads(path.read_text())
+        edit(meta["config"])
+        path.write_text(json.dumps(meta))
+    return dst
+
+
+@pytest.fixture
+def no_rollout(monkeypatch):
+    """Fails the test if evaluation gets as far as building a rollout."""
+
+    def boom(*a, **k):
+        raise AssertionError("evaluation started work despite bad input")
+
+    monkeypatch.setattr("wavelet_jax.evaluation.evaluate.make_rollout", boom)
+
+
+def test_bad_input_errors(smoke_workdir, tmp_path, no_rollout):
+    wd = smoke_workdir
+
+    def err(**kw):
+        kw = dict(dict(episodes=2, progress=False, out=tmp_path / "never"), **kw)
+        with pytest.raises(EvaluationError) as e:
+            evaluate_workdir(kw.pop("workdir", wd), **kw)
+        assert not (tmp_path / "never").exists()
+        return str(e.value)
+
+    # A workdir without checkpoints (config.json only), and a directory that is no workdir.
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(wd / "config.json", bare / "config.json")
+    assert "no checkpoints" in err(workdir=bare, checkpoint="latest") and str(bare) in err(workdir=bare, checkpoint="latest")
+    assert "no best checkpoint" in err(workdir=bare)
+    assert "no config.json" in err(workdir=tmp_path / "missing")
+    assert "step 99" in err(checkpoint=99) and "[4]" in err(checkpoint=99)
+
+    # A checkpoint of another task or camera set than its workdir's config.json says.
+    other_task = _copy_workdir(wd, tmp_path / "other_task", lambda c: c.update(task="insertion"))
+    msg = err(workdir=other_task, checkpoint="latest")
+    assert "transfer_cube" in msg and "insertion" in msg and str(other_task / "checkpoints" / "4") in msg
+    msg = err(workdir=other_task, checkpoint="best")
+    assert "transfer_cube" in msg and str(other_task / "best") in msg
+    other_cams = _copy_workdir(wd, tmp_path / "other_cams", lambda c: c.update(cameras=["top", "left_wrist"]))
+    msg = err(workdir=other_cams, checkpoint="latest")
+    assert "cameras" in msg and "left_wrist" in msg and "checkpoints" in msg
+    # Asking for another task or camera set than the workdir's.
+    msg = err(task="insertion")
+    assert "transfer_cube" in msg and "insertion" in msg and str(wd) in msg
+    msg = err(cameras=["left_wrist"])
+    assert "left_wrist" in msg and "top" in msg
+    bogus = _copy_workdir(wd, tmp_path / "bogus_task", lambda c: c.update(task="juggling"))
+    assert "juggling" in err(workdir=bogus)
+
+    # Table colour, occlusion ranges, seeds, episode counts.
+    assert "'pink'" in err(table_color="pink") and "white" in err(table_color="pink")
+    for bad in ("0.5:1.5", "-0.1:0.2", "0.2:0.1", "2", "0.1:abc", "0.1:0.2:0.3", "nan:0.1", (0.5, 2.0), (0.1,)):
+        msg = err(wpm_occlusion=bad)
+        assert "--wpm-occlusion" in msg and str(bad if isinstance(bad, str) else tuple(bad)) in msg, msg
+    assert "seed index 3" in err(seeds="0,3")
+    assert "'a,b'" in err(seeds="a,b")
+    assert "--episodes" in err(episodes=0)
+    assert "--video" in err(video=-1)
+
+
+def test_parse_occlusion_accepts_good_ranges():
+    assert parse_occlusion("0.06:0.10") == (0.06, 0.10)
+    assert parse_occlusion("0.05") == (0.05, 0.05)
+    assert parse_occlusion((0.0, 1.0)) == (0.0, 1.0)
+    assert parse_occlusion(None) is None and parse_occlusion("") is None
+
+
+def test_cli_reports_bad_input(smoke_workdir):
+    cmd = [sys.executable, str(REPO / "evaluate.py"), "--workdir", str(smoke_workdir), "--table_color", "pink"]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert p.returncode == 1, p.stderr
+    assert "error: --table-color 'pink'" in p.stderr
+
+
+# --------------------------------------------------------------------------------------------------
+# d. The scripted policy through the harness.
+
+
+def test_scripted_through_harness_matches_recorder():
+    """The harness runs the recorder's attempts 24..31 of stack_two_blocks (seed 0) with the
+    scripted policy; the stages reached must be the recorder's, attempt by attempt, as measured by
+    bench/scripted_success.py (attempt 27 reaches Stack only; the others all three stages)."""
+    import envs
+    from envs import record, scripted
+
+    measured = json.loads((REPO / "bench" / "results" / "scripted_success_cpu.json").read_text())
+    assert measured["settings"]["seed"] == 0
+    rec = measured["tasks"]["stack_two_blocks"]
+    first, n = 24, 8
+    expected = np.ones((n, 3), bool)
+    for f in rec["failures"]:
+        if first <= f["attempt"] < first + n:
+            expected[f["attempt"] - first] = np.asarray(f["stages"], bool)
+    assert not expected.all()  # the window holds a recorded failure
+
+    env = envs.make("stack_two_blocks", render=False)
+    rollout = harness.make_rollout(env, scripted.ScriptedController(env), harness.Execution("chunk", chunk_steps=1))
+    keys = record._attempt_keys(0, first, n)
+    res = harness.run_episodes(rollout, None, n, n, seed=0, keys=keys)
+    np.testing.assert_array_equal(res["stages"], expected)
