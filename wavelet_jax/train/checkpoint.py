@@ -60,6 +60,23 @@ def best_manager(workdir: str | os.PathLike, read_only: bool = False) -> ocp.Che
     return _manager(Path(workdir) / "best", 1, read_only)
 
 
+def _local_restore(mngr: ocp.CheckpointManager, step: int, item: str) -> ocp.args.StandardRestore:
+    """Restore arguments that place every array of ``item`` whole on this process's first device.
+
+    Without a target, orbax rebuilds the shardings the checkpoint was saved with, which fails when
+    the run trained on another device count (data- or seed-parallel) than the one reading it.
+    """
+    md = ocp.StandardCheckpointer().metadata(Path(mngr.directory) / str(step) / item)
+    tree = getattr(md, "item_metadata", md)
+    tree = getattr(tree, "tree", tree)
+    dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = jax.tree.map(
+        lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=dev), tree,
+        is_leaf=lambda m: hasattr(m, "shape") and hasattr(m, "dtype"),
+    )
+    return ocp.args.StandardRestore(target)
+
+
 def _try_steps(mngr: ocp.CheckpointManager, restore_fn, what: str):
     """Restores the newest readable step; reports each unreadable one. -> (step, restored)."""
     steps = sorted(mngr.all_steps(), reverse=True)
@@ -160,7 +177,7 @@ def load_policy(
         if not (workdir / "best").exists() or not mngr.all_steps():
             raise CheckpointError(f"{workdir}: no best checkpoint yet (no validation has run)")
         step, out = _try_steps(
-            mngr, lambda s: mngr.restore(s, args=ocp.args.Composite(params=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore())), "best"
+            mngr, lambda s: mngr.restore(s, args=ocp.args.Composite(params=_local_restore(mngr, s, "params"), meta=ocp.args.JsonRestore())), "best"
         )
         tree, ck_meta = out["params"], out["meta"]
     else:
@@ -179,7 +196,7 @@ def load_policy(
             steps = want
 
         def restore(s):
-            return mngr.restore(s, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+            return mngr.restore(s, args=ocp.args.Composite(state=_local_restore(mngr, s, "state"), meta=ocp.args.JsonRestore()))
 
         if steps is None:
             step, out = _try_steps(mngr, restore, "latest")
