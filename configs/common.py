@@ -194,6 +194,9 @@ def run_config(task: str) -> ml_collections.ConfigDict:
     )
     c.pretrained = ml_collections.ConfigDict(dict(resnet18="", efficientnet_b0=""))
     c.sharding = "auto"  # auto | seeds | data
+    # vmap: seeds batched in one program (fast); map: one seed after another inside the step,
+    # bit-identical to single-seed runs (vmapped seeds differ from them by float rounding only).
+    c.seed_axis = "vmap"
     c.distributed = ml_collections.ConfigDict(
         dict(enabled=False, coordinator_address="", num_processes=-1, process_id=-1)
     )

@@ -30,9 +30,12 @@ def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0
         level = np.uint8(np.clip(128 + 100 * offset, 0, 255))
         frames = np.full((T, *size, 3), level, np.uint8)
         frames[:, : size[0] // 2] = (t[:, :, None, None] * 8 % 255).astype(np.uint8)
+        # A textured background: a flat one makes the background encoder's gradient a sum of
+        # cancelling terms (the norms remove a constant map), i.e. pure rounding noise.
+        background = rng.integers(40, 200, (*size, 3)).astype(np.uint8)
         write_episode(
             directory / f"episode_{i}.hdf5", qpos=qpos, qvel=np.zeros_like(qpos), action=action,
-            images={"top": frames}, background={"top": np.full((*size, 3), 90, np.uint8)},
+            images={"top": frames}, background={"top": background},
         )
     return directory
 

@@ -62,6 +62,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"config.data.val_fraction must be in (0, 1), got {config.data.val_fraction}")
     if config.data.get("loader", "grain") not in ("grain", "device"):
         raise ConfigError(f"config.data.loader must be 'grain' or 'device', got {config.data.loader!r}")
+    if config.get("seed_axis", "vmap") not in ("vmap", "map"):
+        raise ConfigError(f"config.seed_axis must be 'vmap' or 'map', got {config.seed_axis!r}")
     if config.get("sharding", "auto") not in ("auto", "seeds", "data"):
         raise ConfigError(f"config.sharding must be 'auto', 'seeds' or 'data', got {config.sharding!r}")
     for name in ("log_every", "val_every", "checkpoint_every", "keep_checkpoints"):

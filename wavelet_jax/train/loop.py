@@ -262,17 +262,25 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     # ---- compiled steps --------------------------------------------------------------------
     one_step = make_train_step(pdef, tx, stats, nan_at_step=int(config.get("debug_nan_at_step", -1)))
+    if config.get("seed_axis", "vmap") == "map":
+        # One seed after another inside the step: each seed runs the single-seed program, so its
+        # parameters match a single-seed run bit for bit (vmapped seeds batch the convolutions into
+        # grouped ones and the matmuls into batched ones, whose float rounding differs).
+        def seeds_step(state, batch):
+            return jax.lax.map(lambda sb: one_step(*sb), (state, batch))
+    else:
+        seeds_step = jax.vmap(one_step)
     if on_device:
         def step_fn(state, data_keys, arrays):
             bkeys = jax.vmap(lambda k, t: jax.random.fold_in(jax.random.wrap_key_data(k), t))(data_keys, state.step)
             batch = jax.vmap(data_memory.sample_batch, in_axes=(0, None, None, None))(bkeys, arrays, B, H)
             batch = jax.lax.with_sharding_constraint(batch, layout.batch)
-            return jax.vmap(one_step)(state, batch)
+            return seeds_step(state, batch)
 
         train_step = jax.jit(step_fn, in_shardings=(state_sharding, layout.state, layout.replicated),
                              out_shardings=(state_sharding, None), donate_argnums=0)
     else:
-        train_step = jax.jit(jax.vmap(one_step), in_shardings=(state_sharding, layout.batch),
+        train_step = jax.jit(seeds_step, in_shardings=(state_sharding, layout.batch),
                              out_shardings=(state_sharding, None), donate_argnums=0)
     eval_step = jax.jit(jax.vmap(make_eval_step(pdef, stats), in_axes=(0, None)))
     best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
