@@ -31,8 +31,8 @@ run_step() {  # name limit_s command...
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$RES/nvidia_smi.txt" 2>&1
 for s in "${steps[@]}"; do
   case $s in
-    latency) run_step latency 150 python bench/latency.py --repeats 100 --out "$RES/latency_h100.json" ;;
-    sim) run_step sim 170 python bench/sim_throughput.py --batch 64,256,1024,4096 --res 120x160,240x320 \
+    latency) run_step latency 140 python bench/latency.py --repeats 60 --warmup 5 --out "$RES/latency_h100.json" ;;
+    sim) run_step sim 150 python bench/sim_throughput.py --batch 256,1024,4096 --res 120x160 \
            --seconds 1.5 --out "$RES/sim_throughput_h100.json" ;;
     train) run_step train 130 python bench/train_throughput.py --image 480x640 --batch 32 \
              --seeds 1,4,10 --repeats 10 --out "$RES/train_throughput_h100.json" ;;
@@ -42,7 +42,7 @@ for s in "${steps[@]}"; do
                  --out "$RES/backbones_h100.json" ;;
     loader) run_step loader 60 python bench/loader_throughput.py --sizes 240x320,480x640 --workers 0,4,8 \
               --memory --out "$RES/loader_throughput_h100.json" ;;
-    eval) run_step eval 150 python bench/eval_throughput.py --out "$RES/eval_throughput_h100.json" ;;
+    eval) run_step eval 170 python bench/eval_throughput.py --out "$RES/eval_throughput_h100.json" ;;
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
               -k "torchvision" -p no:cacheprovider ;;
     *) echo "unknown step $s"; exit 2 ;;
