@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 
 flags.DEFINE_string("workdir", None, "Training workdir to evaluate (rebuilt from the workdir alone).")
 flags.DEFINE_string("sweep", None, "Glob of workdirs to evaluate into one comparison table, e.g. 'runs/*'.")
@@ -42,6 +42,8 @@ FLAGS = flags.FLAGS
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if not flags.FLAGS["verbosity"].present:  # orbax's per-save INFO lines would bury the progress bar
+        logging.set_verbosity(logging.WARNING)
     from wavelet_jax.evaluation.evaluate import EvaluationError, evaluate_scripted, evaluate_workdir, sweep
 
     try:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -27,6 +27,8 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if not flags.FLAGS["verbosity"].present:  # orbax's per-save INFO lines would bury the progress bar
+        logging.set_verbosity(logging.WARNING)
     from wavelet_jax.train import ConfigError, NonFiniteLossError, train_and_evaluate
     from wavelet_jax.train.checkpoint import CheckpointError
 

@@ -30,22 +30,17 @@ forward and returns ``(actions_hat, mu, logvar)``.
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Mapping
-from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wavelet_jax.models.common import ModelConfigMixin
 from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
 from wavelet_jax.models.transformer import sine_encoding_1d, sine_encoding_2d
 
 __all__ = ["ACTConfig", "ACT", "ACT_PAPER_PARAMS"]
 
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
-_NORMS = ("group", "frozen_bn")
-BACKBONE_STRIDE = 32
 # The ACT parameter count the Wavelet Policy paper reports (its Table of params and latency).
 ACT_PAPER_PARAMS = 83.92e6
 
@@ -55,7 +50,7 @@ _embed_init = nn.initializers.normal(stddev=1.0)
 
 
 @dataclasses.dataclass(frozen=True)
-class ACTConfig:
+class ACTConfig(ModelConfigMixin):
     """Every size of the ACT baseline. Frozen and hashable (it is a Linen attribute).
 
     Defaults are ACT's (architecture reference, "ACT baseline facts") with the paper's chunk
@@ -93,40 +88,11 @@ class ACTConfig:
                      "num_heads", "ff_dim", "enc_layers", "dec_layers", "cvae_layers", "latent_dim"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ACTConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.norm not in _NORMS:
-            raise ValueError(f"ACTConfig.norm {self.norm!r} is not one of {_NORMS}")
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"ACTConfig.dtype {self.dtype!r} is not one of {tuple(_DTYPES)}")
-        if self.d_model % self.num_heads:
-            raise ValueError(f"ACTConfig.d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+        self._check_common()
         if self.d_model % 4:
             raise ValueError(f"ACTConfig.d_model {self.d_model} must be divisible by 4 (2-D sine encoding)")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"ACTConfig.dropout {self.dropout} must be in [0, 1)")
+        self._check_dropout()
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "ACTConfig":
-        """Build from a mapping (e.g. an ml_collections ``ConfigDict``); unknown keys raise."""
-        d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"ACTConfig.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
-        return cls(**d)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["image_size"] = list(self.image_size)
-        return d
-
-    @property
-    def compute_dtype(self):
-        return _DTYPES[self.dtype]
-
-    @property
-    def feature_grid(self) -> tuple[int, int]:
-        """(h, w) of the trunk map: ceil(H / 32), ceil(W / 32) (15 x 20 at 480 x 640)."""
-        return tuple(math.ceil(s / BACKBONE_STRIDE) for s in self.image_size)
 
 
 # --------------------------------------------------------------------------------------------------

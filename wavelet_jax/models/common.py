@@ -18,6 +18,8 @@ statistics are reduced in float32 by Flax whatever the compute dtype.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Any, Mapping
 
 import flax.linen as nn
@@ -166,3 +168,51 @@ def with_frozen_norms(tx: optax.GradientTransformation, variables: Mapping[str, 
     """
     labels = jax.tree.map(lambda trainable: "trainable" if trainable else "frozen", trainable_mask(variables))
     return optax.multi_transform({"trainable": tx, "frozen": optax.set_to_zero()}, labels)
+
+
+# ---- shared by the model config dataclasses (PolicyConfig, ACTConfig) ---------------------------
+
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+NORMS = ("group", "frozen_bn")
+BACKBONE_STRIDE = 32
+
+
+class ModelConfigMixin:
+    """Dict round trip, compute dtype, trunk grid and the common checks of a frozen config dataclass."""
+
+    def _check_common(self) -> None:
+        name = type(self).__name__
+        if self.norm not in NORMS:
+            raise ValueError(f"{name}.norm {self.norm!r} is not one of {NORMS}")
+        if self.dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"{name}.dtype {self.dtype!r} is not one of {tuple(COMPUTE_DTYPES)}")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"{name}.d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+
+    def _check_dropout(self) -> None:
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"{type(self).__name__}.dropout {self.dropout} must be in [0, 1)")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]):
+        """Build from a mapping (e.g. an ml_collections ``ConfigDict``); unknown keys raise."""
+        d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{cls.__name__}.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["image_size"] = list(self.image_size)
+        return d
+
+    @property
+    def compute_dtype(self):
+        return COMPUTE_DTYPES[self.dtype]
+
+    @property
+    def feature_grid(self) -> tuple[int, int]:
+        """(h, w) of the trunk map: ceil(H / 32), ceil(W / 32) (15 x 20 at 480 x 640)."""
+        return tuple(math.ceil(s / BACKBONE_STRIDE) for s in self.image_size)

@@ -20,7 +20,6 @@ actions; never touches the background encoder), and ``__call__`` for training (b
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -31,6 +30,7 @@ import numpy as np
 
 from wavelet_jax import wavelets
 from wavelet_jax.models.efficientnet import EfficientNetB0
+from wavelet_jax.models.common import ModelConfigMixin
 from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
 from wavelet_jax.models.tokens import AuxiliaryMap, VisualTokenizer, WorldPriorMemory
 from wavelet_jax.models.transformer import (
@@ -43,13 +43,10 @@ from wavelet_jax.models.transformer import (
 
 __all__ = ["PolicyConfig", "WaveletPolicy", "encode_world", "act", "backbone_paths", "with_pretrained_backbones"]
 
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
-_NORMS = ("group", "frozen_bn")
-BACKBONE_STRIDE = 32
 
 
 @dataclasses.dataclass(frozen=True)
-class PolicyConfig:
+class PolicyConfig(ModelConfigMixin):
     """Every size of the Wavelet Policy. Frozen and hashable (it is a Linen attribute).
 
     Defaults are the paper's (Table "Key hyperparameters") and, where it is silent, the authors'
@@ -115,40 +112,11 @@ class PolicyConfig:
             )
         if self.wavelet not in wavelets.WAVELET_BASES:
             raise ValueError(f"PolicyConfig.wavelet {self.wavelet!r} is not one of {wavelets.WAVELET_BASES}")
-        if self.norm not in _NORMS:
-            raise ValueError(f"PolicyConfig.norm {self.norm!r} is not one of {_NORMS}")
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"PolicyConfig.dtype {self.dtype!r} is not one of {tuple(_DTYPES)}")
-        if self.d_model % self.num_heads:
-            raise ValueError(f"PolicyConfig.d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+        self._check_common()
         if self.aux_pos_dim % 4:
             raise ValueError(f"PolicyConfig.aux_pos_dim {self.aux_pos_dim} must be divisible by 4")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"PolicyConfig.dropout {self.dropout} must be in [0, 1)")
+        self._check_dropout()
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PolicyConfig":
-        """Build from a mapping (e.g. an ml_collections ``ConfigDict``); unknown keys raise."""
-        d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"PolicyConfig.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
-        return cls(**d)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["image_size"] = list(self.image_size)
-        return d
-
-    @property
-    def compute_dtype(self):
-        return _DTYPES[self.dtype]
-
-    @property
-    def feature_grid(self) -> tuple[int, int]:
-        """(h, w) of the trunk map: ceil(H / 32), ceil(W / 32) (15 x 20 at 480 x 640)."""
-        return tuple(math.ceil(s / BACKBONE_STRIDE) for s in self.image_size)
 
     @property
     def band_lengths(self) -> list[int]:
