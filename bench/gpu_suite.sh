@@ -15,6 +15,8 @@ mkdir -p "$RES"
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity)
+# QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
+QUICK=${QUICK:-0}
 
 bundle() { tar -czf "$OUT/gpu_results.tar.gz" -C "$OUT" results; }
 run_step() {  # name limit_s command...
@@ -31,18 +33,23 @@ run_step() {  # name limit_s command...
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$RES/nvidia_smi.txt" 2>&1
 for s in "${steps[@]}"; do
   case $s in
-    latency) run_step latency 140 python bench/latency.py --repeats 60 --warmup 5 --out "$RES/latency_h100.json" ;;
-    sim) run_step sim 150 python bench/sim_throughput.py --batch 256,1024,4096 --res 120x160 \
+    latency) if [ "$QUICK" = 1 ]; then run_step latency 100 python bench/latency.py --models wavelet1,act1 \
+               --repeats 40 --warmup 5 --batches 8 --out "$RES/latency_h100.json"
+             else run_step latency 140 python bench/latency.py --repeats 60 --warmup 5 --out "$RES/latency_h100.json"; fi ;;
+    sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
+           --parts $([ "$QUICK" = 1 ] && echo combined || echo render,physics,combined) --batch 1024,4096 --res 120x160 \
            --seconds 1.5 --out "$RES/sim_throughput_h100.json" ;;
-    train) run_step train 130 python bench/train_throughput.py --image 480x640 --batch 32 \
-             --seeds 1,4,10 --repeats 10 --out "$RES/train_throughput_h100.json" ;;
+    train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 130) python bench/train_throughput.py --image 480x640 \
+             --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
+             --out "$RES/train_throughput_h100.json" ;;
     record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
               --batch 50 --out "$RES/record_speed_h100_480x640.json" ;;
     backbones) run_step backbones 60 python bench/backbones.py --batch 32 --iters 10 \
                  --out "$RES/backbones_h100.json" ;;
     loader) run_step loader 60 python bench/loader_throughput.py --sizes 240x320,480x640 --workers 0,4,8 \
               --memory --out "$RES/loader_throughput_h100.json" ;;
-    eval) run_step eval 170 python bench/eval_throughput.py --out "$RES/eval_throughput_h100.json" ;;
+    eval) run_step eval $([ "$QUICK" = 1 ] && echo 110 || echo 170) python bench/eval_throughput.py \
+            --res $([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640) --out "$RES/eval_throughput_h100.json" ;;
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
               -k "torchvision" -p no:cacheprovider ;;
     *) echo "unknown step $s"; exit 2 ;;
