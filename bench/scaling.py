@@ -72,7 +72,7 @@ def _setup(args, num_devices: int, mode: str, num_seeds: int, batch: int):
 
     from wavelet_jax.data.stats import NormStats
     from wavelet_jax.train.policies import build_policy, zeros_batch
-    from wavelet_jax.train.sharding import Layout
+    from wavelet_jax.train.sharding import Layout, over_seeds
     from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
 
     devices = jax.devices()
@@ -102,7 +102,7 @@ def _setup(args, num_devices: int, mode: str, num_seeds: int, batch: int):
     }
     host = {k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in host.items()}
     device_batch = layout.put_batch(host)
-    step = jax.jit(jax.vmap(make_train_step(pdef, tx, stats)), in_shardings=(state_sharding, layout.batch),
+    step = jax.jit(over_seeds(make_train_step(pdef, tx, stats), layout), in_shardings=(state_sharding, layout.batch),
                    out_shardings=(state_sharding, None), donate_argnums=0)
     return state, device_batch, step
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ from wavelet_jax.train import finetune
 from wavelet_jax.train.config import ConfigError, check_config, config_fingerprint
 from wavelet_jax.train.metrics import MetricsWriter
 from wavelet_jax.train.policies import build_policy, zeros_batch
-from wavelet_jax.train.sharding import make_layout
+from wavelet_jax.train.sharding import make_layout, over_seeds
 from wavelet_jax.train.state import (
     create_train_state,
     make_eval_step,
@@ -262,14 +261,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     # ---- compiled steps --------------------------------------------------------------------
     one_step = make_train_step(pdef, tx, stats, nan_at_step=int(config.get("debug_nan_at_step", -1)))
-    if config.get("seed_axis", "vmap") == "map":
-        # One seed after another inside the step: each seed runs the single-seed program, so its
-        # parameters match a single-seed run bit for bit (vmapped seeds batch the convolutions into
-        # grouped ones and the matmuls into batched ones, whose float rounding differs).
-        def seeds_step(state, batch):
-            return jax.lax.map(lambda sb: one_step(*sb), (state, batch))
-    else:
-        seeds_step = jax.vmap(one_step)
+    seeds_step = over_seeds(one_step, layout, config.get("seed_axis", "vmap"))
     if on_device:
         def step_fn(state, data_keys, arrays):
             bkeys = jax.vmap(lambda k, t: jax.random.fold_in(jax.random.wrap_key_data(k), t))(data_keys, state.step)

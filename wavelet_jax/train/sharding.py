@@ -20,7 +20,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-__all__ = ["Layout", "make_layout"]
+__all__ = ["Layout", "make_layout", "over_seeds"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,3 +65,26 @@ def make_layout(num_seeds: int, batch_size: int, mode: str = "auto") -> Layout:
     if mode not in ("seeds", "data"):
         raise ValueError(f"sharding must be 'auto', 'seeds' or 'data', got {mode!r}")
     return Layout(mesh, mode)
+
+
+def over_seeds(step, layout: Layout, seed_axis: str = "vmap"):
+    """``step(state, batch)`` of one seed -> the step over a leading seed axis of both.
+
+    ``seed_axis="vmap"`` batches the seeds into one program; ``"map"`` runs them one after another
+    inside it, so each seed runs the single-seed program and matches a single-seed run bit for bit
+    (vmapped seeds turn convolutions into grouped ones and matmuls into batched ones, which round
+    differently). With the seeds split over several devices the result runs under ``shard_map``:
+    each device batches only its own seeds, so XLA never partitions a grouped convolution (which it
+    cannot do for some group counts, e.g. 3 seeds per device).
+    """
+    if seed_axis == "map":
+        def seeds_step(state, batch):
+            return jax.lax.map(lambda sb: step(*sb), (state, batch))
+    elif seed_axis == "vmap":
+        seeds_step = jax.vmap(step)
+    else:
+        raise ValueError(f"seed_axis must be 'vmap' or 'map', got {seed_axis!r}")
+    if layout.mode == "seeds" and layout.num_devices > 1:
+        seeds_step = jax.shard_map(seeds_step, mesh=layout.mesh, in_specs=(P("data"), P("data")),
+                                   out_specs=(P("data"), P("data")), check_vma=False)
+    return seeds_step
