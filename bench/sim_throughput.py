@@ -25,11 +25,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench.common import machine  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -38,30 +39,6 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from envs.render import Renderer, model_geom_rgba  # noqa: E402
-
-
-def machine_info() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    dev = jax.devices()[0]
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "device": getattr(dev, "device_kind", str(dev)),
-        "device_count": jax.device_count(),
-        "mujoco": mujoco.__version__,
-    }
 
 
 def synthetic_scene_xml(n: int = 40, seed: int = 0) -> str:
@@ -271,7 +248,7 @@ def main(argv=None):
     if unknown:
         p.error(f"unknown --parts {sorted(unknown)}")
 
-    info = machine_info()
+    info = machine()
     print(json.dumps(info))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
 
