@@ -5,7 +5,7 @@
 #
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
-# Steps: latency sim train record backbones loader eval parity. Needs OUT (a directory) set; results
+# Steps: latency sim train record backbones loader eval parity soak. Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -14,7 +14,7 @@ RES="$OUT/results"
 mkdir -p "$RES"
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
 steps=("$@")
-[ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity)
+[ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity soak)
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
 
@@ -52,6 +52,7 @@ for s in "${steps[@]}"; do
             --res $([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640) --out "$RES/eval_throughput_h100.json" ;;
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
               -k "torchvision" -p no:cacheprovider ;;
+    soak) run_step soak 170 python bench/soak.py --envs 64 --steps 1000 --chunk 100 --out "$RES/soak_h100.json" ;;
     *) echo "unknown step $s"; exit 2 ;;
   esac
 done
