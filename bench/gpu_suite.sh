@@ -35,7 +35,7 @@ for s in "${steps[@]}"; do
   case $s in
     latency) if [ "$QUICK" = 1 ]; then run_step latency 100 python bench/latency.py --models wavelet1,act1 \
                --repeats 40 --warmup 5 --batches 8 --out "$RES/latency_h100.json"
-             else run_step latency 140 python bench/latency.py --repeats 60 --warmup 5 --out "$RES/latency_h100.json"; fi ;;
+             else run_step latency 140 python bench/latency.py --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_h100.json"; fi ;;
     sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
            --parts $([ "$QUICK" = 1 ] && echo combined || echo render,physics,combined) --batch 1024,4096 --res 120x160 \
            --seconds 1.5 --out "$RES/sim_throughput_h100.json" ;;

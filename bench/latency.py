@@ -223,7 +223,8 @@ def _compile(fn, args) -> tuple[Any, float]:
     return compiled, time.perf_counter() - t0
 
 
-def run(args) -> dict:
+def run(args, save=None) -> dict:
+    """Times every model; ``save(partial_result)`` is called after each batch size."""
     sizes, variables = {}, {}
     for name in args.models:
         model, cfg, init_args, _ = build(name, args.image_size, "float32")
@@ -259,6 +260,8 @@ def run(args) -> dict:
                 t["frames_per_s"] = b / (t["median_ms"] / 1e3)
                 next(r for r in rows if (r["model"], r["dtype"]) == (c["model"], c["dtype"]))["batches"][str(b)] = t
         del cases
+        if save is not None:
+            save({"sizes": sizes, "rows": rows})
     return {"sizes": sizes, "rows": rows}
 
 
@@ -291,10 +294,20 @@ def main(argv=None) -> dict:
         p.error(f"--repeats must be >= 1 and --warmup >= 0, got {args.repeats} and {args.warmup}")
 
     machine = _machine()
-    result = run(args)
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k != "out"}
-    out = {"benchmark": "latency", "machine": machine, "settings": settings, "git_commit": _git_commit(),
-           "paper": PAPER, **result}
+    path = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"latency_{machine['backend']}.json")
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+
+    def save(result):  # atomically, after every batch size: a run stopped at a time limit keeps the rest
+        out = {"benchmark": "latency", "machine": machine, "settings": settings, "git_commit": _git_commit(),
+               "paper": PAPER, **result}
+        with open(path + ".tmp", "w") as f:
+            json.dump(out, f, indent=1)
+        os.replace(path + ".tmp", path)
+        return out
+
+    result = run(args, save)
+    out = save(result)
     print(_table(result, machine))
     # The paper's target: the one-camera Wavelet Policy at <= 2 ms per frame and faster than ACT.
     for dtype in args.dtypes:
@@ -302,10 +315,6 @@ def main(argv=None) -> dict:
         if "wavelet1" in lat and "act1" in lat:
             print(f"{dtype}: wavelet1 {lat['wavelet1']:.2f} ms vs act1 {lat['act1']:.2f} ms "
                   f"(x{lat['act1'] / lat['wavelet1']:.2f}); <= 2 ms: {lat['wavelet1'] <= 2.0}")
-    path = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"latency_{machine['backend']}.json")
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(out, f, indent=1)
     print(f"wrote {path}")
     return out
 

@@ -86,12 +86,15 @@ def main(argv=None) -> int:
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
+    done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):
-        r = measure(dtype, s)
+        if (dtype, s) not in done:  # one seed in the seed dtype is also that dtype's row: measured once
+            done[(dtype, s)] = measure(dtype, s)
         if kind == "dtype":
-            result["dtypes"][dtype] = r
+            result["dtypes"][dtype] = done[(dtype, s)]
         else:
-            result["seeds"][str(s)] = r
+            result["seeds"][str(s)] = done[(dtype, s)]
+        write_result(args.out, result)  # after every job, so a run stopped at a time limit keeps the rest
     one = result["seeds"].get("1")
     if one:
         for s, r in result["seeds"].items():
