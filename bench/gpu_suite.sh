@@ -31,28 +31,31 @@ run_step() {  # name limit_s command...
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$RES/nvidia_smi.txt" 2>&1
+# Result files are named after the card (h100, h200, ...), so numbers from different cards never mix.
+GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n1 | grep -oiE '[A-Z][0-9]{3}' | head -n1 | tr 'A-Z' 'a-z')
+GPU=${GPU:-gpu}
 for s in "${steps[@]}"; do
   case $s in
     latency) if [ "$QUICK" = 1 ]; then run_step latency 100 python bench/latency.py --models wavelet1,act1 \
-               --repeats 40 --warmup 5 --batches 8 --out "$RES/latency_h100.json"
-             else run_step latency 140 python bench/latency.py --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_h100.json"; fi ;;
+               --repeats 40 --warmup 5 --batches 8 --out "$RES/latency_${GPU}.json"
+             else run_step latency 140 python bench/latency.py --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_${GPU}.json"; fi ;;
     sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
            --parts $([ "$QUICK" = 1 ] && echo combined || echo render,physics,combined) --batch 1024,4096 --res 120x160 \
-           --seconds 1.5 --out "$RES/sim_throughput_h100.json" ;;
+           --seconds 1.5 --out "$RES/sim_throughput_${GPU}.json" ;;
     train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 130) python bench/train_throughput.py --image 480x640 \
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
-             --out "$RES/train_throughput_h100.json" ;;
+             --out "$RES/train_throughput_${GPU}.json" ;;
     record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
-              --batch 50 --out "$RES/record_speed_h100_480x640.json" ;;
+              --batch 50 --out "$RES/record_speed_${GPU}_480x640.json" ;;
     backbones) run_step backbones 60 python bench/backbones.py --batch 32 --iters 10 \
-                 --out "$RES/backbones_h100.json" ;;
+                 --out "$RES/backbones_${GPU}.json" ;;
     loader) run_step loader 60 python bench/loader_throughput.py --sizes 240x320,480x640 --workers 0,4,8 \
-              --memory --out "$RES/loader_throughput_h100.json" ;;
+              --memory --out "$RES/loader_throughput_${GPU}.json" ;;
     eval) run_step eval $([ "$QUICK" = 1 ] && echo 110 || echo 170) python bench/eval_throughput.py \
-            --res $([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640) --out "$RES/eval_throughput_h100.json" ;;
+            --res $([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640) --out "$RES/eval_throughput_${GPU}.json" ;;
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
               -k "torchvision" -p no:cacheprovider ;;
-    soak) run_step soak 170 python bench/soak.py --envs 64 --steps 1000 --chunk 100 --out "$RES/soak_h100.json" ;;
+    soak) run_step soak 170 python bench/soak.py --envs 64 --steps 1000 --chunk 100 --out "$RES/soak_${GPU}.json" ;;
     *) echo "unknown step $s"; exit 2 ;;
   esac
 done
