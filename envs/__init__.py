@@ -5,7 +5,11 @@
     state = env.reset(key); state = env.step(state, action)
 """
 
-from envs.env import ACTION_SIZE, Env, EnvIds, EnvState, make
-from envs.tasks import TASKS
+from envs import cpu_linalg
+
+cpu_linalg.install()  # before anything is compiled: see envs/cpu_linalg.py (a CPU hang in jaxlib's LAPACK batching)
+
+from envs.env import ACTION_SIZE, Env, EnvIds, EnvState, make  # noqa: E402
+from envs.tasks import TASKS  # noqa: E402
 
 __all__ = ["ACTION_SIZE", "Env", "EnvIds", "EnvState", "TASKS", "make"]
