@@ -5,7 +5,8 @@
 #
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
-# Steps: latency sim train record backbones loader eval parity soak. Needs OUT (a directory) set; results
+# Steps: latency sim train record backbones loader eval parity soak (train and eval get 400 s each:
+# on one H100 their 480x640 compiles outlasted 130 s and 170 s). Steps Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -43,7 +44,7 @@ for s in "${steps[@]}"; do
     sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
            --parts $([ "$QUICK" = 1 ] && echo combined || echo combined,render,physics) --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
            --seconds 1.5 --out "$RES/sim_throughput_${GPU}.json" ;;
-    train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 130) python bench/train_throughput.py --image 480x640 \
+    train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/train_throughput.py --image 480x640 \
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
              --out "$RES/train_throughput_${GPU}.json" ;;
     record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
@@ -52,7 +53,7 @@ for s in "${steps[@]}"; do
                  --out "$RES/backbones_${GPU}.json" ;;
     loader) run_step loader 60 python bench/loader_throughput.py --sizes 240x320,480x640 --workers 0,4,8 \
               --memory --out "$RES/loader_throughput_${GPU}.json" ;;
-    eval) run_step eval $([ "$QUICK" = 1 ] && echo 110 || echo 170) python bench/eval_throughput.py \
+    eval) run_step eval $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/eval_throughput.py \
             --res $([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640) --out "$RES/eval_throughput_${GPU}.json" ;;
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
               -k "torchvision" -p no:cacheprovider ;;
