@@ -6,7 +6,7 @@
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
 # Steps: latency sim train record backbones loader eval parity soak (train and eval get 400 s each:
-# on one H100 their 480x640 compiles outlasted 130 s and 170 s). Steps Needs OUT (a directory) set; results
+# on one H100 their 480x640 compiles outlasted 130 s and 170 s). Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
 cd "$(dirname "$0")/.."
