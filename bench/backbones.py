@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -26,30 +25,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
+from bench.common import machine, write_result  # noqa: E402
 from wavelet_jax.models.efficientnet import EfficientNetB0  # noqa: E402
 from wavelet_jax.models.resnet import ResNet18  # noqa: E402
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "cpu": _cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "backend": jax.default_backend(),
-        "devices": [d.device_kind for d in jax.devices()],
-        "jax": jax.__version__,
-    }
 
 
 def _time(fn, args, iters: int) -> tuple[float, float]:
@@ -98,10 +76,7 @@ def main(argv=None) -> int:
             results.append(row)
             tqdm.write(json.dumps(row))
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"backbones_{jax.default_backend()}.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({"machine": _machine(), "results": results}, f, indent=2)
-    print(f"wrote {out}")
+    write_result(out, {"machine": machine(), "results": results})
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Shared helpers of the benchmark scripts: machine description, timing, JSON output."""
+"""Shared helpers of the benchmark scripts: machine description, timing, JSON output, and the
+seed-stacked train-step set-up of the training benchmarks."""
 
 from __future__ import annotations
 
@@ -32,6 +33,8 @@ def machine() -> dict:
         "device": dev.device_kind,
         "device_count": jax.device_count(),
         "jax": jax.__version__,
+        # Other processes may share a CPU machine; the load average says how much of it this run had.
+        "load_average_1m_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
     }
     try:
         import mujoco
@@ -64,3 +67,37 @@ def write_result(path: str | os.PathLike, result: dict) -> None:
     tmp.write_text(json.dumps(result, indent=1))
     os.replace(tmp, path)
     print(f"wrote {path}")
+
+
+def seed_stacked_train_setup(config, num_seeds: int, batch: int):
+    """What a train-step benchmark needs for ``num_seeds`` seeds of ``config`` at batch ``batch``:
+    ``(step, state, host_batch)``. ``step`` is the one-seed train step (unit normalisation stats);
+    ``state`` holds the seeds' initial train states stacked on a leading axis, and ``host_batch`` one
+    random batch repeated per seed, both as numpy arrays for the caller to place on its devices."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from wavelet_jax.data.stats import NormStats
+    from wavelet_jax.train.policies import build_policy, zeros_batch
+    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
+
+    stats = NormStats(*(f(14, np.float32) for f in (np.zeros, np.ones, np.zeros, np.ones)))
+    pdef = build_policy(config)
+    example = zeros_batch(config, 1)
+    abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
+    tx = make_optimizer(config, pdef.trainable(abstract))
+    init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
+    states = [jax.device_get(init(jnp.int32(s))) for s in range(num_seeds)]
+    state = jax.tree.map(lambda *xs: np.stack(xs), *states)
+    rng = np.random.default_rng(0)
+    z = zeros_batch(config, batch)
+    one = {
+        "images": rng.integers(0, 256, z["images"].shape, dtype=np.uint8),
+        "background": rng.integers(0, 256, z["background"].shape, dtype=np.uint8),
+        "qpos": rng.normal(size=z["qpos"].shape).astype(np.float32),
+        "actions": rng.normal(size=z["actions"].shape).astype(np.float32),
+        "is_pad": np.zeros(z["is_pad"].shape, bool),
+    }
+    host_batch = {k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in one.items()}
+    return make_train_step(pdef, tx, stats), state, host_batch

@@ -25,10 +25,8 @@ cost no time. Writes JSON naming the machine to ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import sys
 import time
 from typing import Any
@@ -40,6 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
+from bench.common import machine as _machine, write_result  # noqa: E402
 from wavelet_jax.models.act import ACT, ACT_PAPER_PARAMS, ACTConfig  # noqa: E402
 from wavelet_jax.models.common import count_params, trainable_mask  # noqa: E402
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy  # noqa: E402
@@ -54,17 +53,6 @@ PAPER = {
 }
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _git_commit() -> str | None:
     import subprocess
 
@@ -74,19 +62,6 @@ def _git_commit() -> str | None:
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
-
-
-def _machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "cpu": _cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "backend": jax.default_backend(),
-        "devices": [d.device_kind for d in jax.devices()],
-        "jax": jax.__version__,
-        # Other processes share a CPU machine; the load average says how much of it this run had.
-        "load_average_1m_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
-    }
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -266,7 +241,7 @@ def run(args, save=None) -> dict:
 
 
 def _table(result, machine) -> str:
-    lines = [f"machine: {machine['backend']} {', '.join(sorted(set(machine['devices'])))} | cpu {machine['cpu']} "
+    lines = [f"machine: {machine['backend']} {machine['device']} x{machine['device_count']} | cpu {machine['cpu']} "
              f"x{machine['cpu_count']} | jax {machine['jax']}"]
     lines.append("sizes (M parameters; trainable in brackets; paper's in the last column):")
     for name, s in result["sizes"].items():
@@ -296,14 +271,11 @@ def main(argv=None) -> dict:
     machine = _machine()
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k != "out"}
     path = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"latency_{machine['backend']}.json")
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
 
-    def save(result):  # atomically, after every batch size: a run stopped at a time limit keeps the rest
+    def save(result):  # after every batch size: a run stopped at a time limit keeps the rest
         out = {"benchmark": "latency", "machine": machine, "settings": settings, "git_commit": _git_commit(),
                "paper": PAPER, **result}
-        with open(path + ".tmp", "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(path + ".tmp", path)
+        write_result(path, out)
         return out
 
     result = run(args, save)
@@ -315,7 +287,6 @@ def main(argv=None) -> dict:
         if "wavelet1" in lat and "act1" in lat:
             print(f"{dtype}: wavelet1 {lat['wavelet1']:.2f} ms vs act1 {lat['act1']:.2f} ms "
                   f"(x{lat['act1'] / lat['wavelet1']:.2f}); <= 2 ms: {lat['wavelet1'] <= 2.0}")
-    print(f"wrote {path}")
     return out
 
 

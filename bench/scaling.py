@@ -37,7 +37,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.common import time_fn, write_result  # noqa: E402
+from bench.common import seed_stacked_train_setup, time_fn, write_result  # noqa: E402
 
 FAKE_DEVICE_NOTE = (
     "CPU fake devices (--xla_force_host_platform_device_count) all share the same CPU cores, so "
@@ -66,14 +66,10 @@ def _setup(args, num_devices: int, mode: str, num_seeds: int, batch: int):
     """State, batch and jitted step of ``num_seeds`` seeds and global batch ``batch`` on the
     first ``num_devices`` devices, in the layout ``mode`` ("data" or "seeds")."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from jax.sharding import Mesh
 
-    from wavelet_jax.data.stats import NormStats
-    from wavelet_jax.train.policies import build_policy, zeros_batch
     from wavelet_jax.train.sharding import Layout, over_seeds
-    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
 
     devices = jax.devices()
     if len(devices) < num_devices:
@@ -81,28 +77,11 @@ def _setup(args, num_devices: int, mode: str, num_seeds: int, batch: int):
     layout = Layout(Mesh(np.asarray(devices[:num_devices]), ("data",)), mode)
     config = _config(args)
     config.batch_size = batch
-    stats = NormStats(*(f(14, np.float32) for f in (np.zeros, np.ones, np.zeros, np.ones)))
-    pdef = build_policy(config)
-    example = zeros_batch(config, 1)
-    abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
-    tx = make_optimizer(config, pdef.trainable(abstract))
-    init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
-    states = [jax.device_get(init(jnp.int32(s))) for s in range(num_seeds)]
-    stacked = jax.tree.map(lambda *xs: np.stack(xs), *states)
+    one_step, stacked, host = seed_stacked_train_setup(config, num_seeds, batch)
     state_sharding = jax.tree.map(lambda _: layout.state, stacked)
     state = jax.device_put(stacked, state_sharding)
-    rng = np.random.default_rng(0)
-    z = zeros_batch(config, batch)
-    host = {
-        "images": rng.integers(0, 256, z["images"].shape, dtype=np.uint8),
-        "background": rng.integers(0, 256, z["background"].shape, dtype=np.uint8),
-        "qpos": rng.normal(size=z["qpos"].shape).astype(np.float32),
-        "actions": rng.normal(size=z["actions"].shape).astype(np.float32),
-        "is_pad": np.zeros(z["is_pad"].shape, bool),
-    }
-    host = {k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in host.items()}
     device_batch = layout.put_batch(host)
-    step = jax.jit(over_seeds(make_train_step(pdef, tx, stats), layout), in_shardings=(state_sharding, layout.batch),
+    step = jax.jit(over_seeds(one_step, layout), in_shardings=(state_sharding, layout.batch),
                    out_shardings=(state_sharding, None), donate_argnums=0)
     return state, device_batch, step
 

@@ -30,7 +30,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, write_result  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -250,14 +250,9 @@ def main(argv=None):
 
     info = machine()
     print(json.dumps(info))
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
 
-    def write(results):
-        # Rewritten after every part, so an interrupted run keeps what it measured.
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"machine": info, "args": vars(args), "results": results}, f, indent=1)
-        os.replace(tmp, args.out)
+    def write(results):  # after every part, so an interrupted run keeps what it measured
+        write_result(args.out, {"machine": info, "args": vars(args), "results": results})
 
     results = []
     for part in tqdm(parts, desc="parts"):
@@ -266,7 +261,6 @@ def main(argv=None):
         else:
             bench_env(args, results, part)
         write(results)
-    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import machine, time_fn, write_result  # noqa: E402
+from bench.common import machine, seed_stacked_train_setup, time_fn, write_result  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -33,18 +33,12 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     import jax
-    import jax.numpy as jnp
-    import numpy as np
     from tqdm.auto import tqdm
 
     from configs import common
-    from wavelet_jax.data.stats import NormStats
-    from wavelet_jax.train.policies import build_policy, zeros_batch
-    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
 
     h, w = (int(v) for v in args.image.lower().split("x"))
     cams = ("top", "angle", "left_wrist", "right_wrist")[: args.cameras]
-    stats = NormStats(np.zeros(14, np.float32), np.ones(14, np.float32), np.zeros(14, np.float32), np.ones(14, np.float32))
 
     def setup(dtype: str, num_seeds: int):
         config = common.get_config("insertion", "smoke" if args.tiny else None)
@@ -52,25 +46,9 @@ def main(argv=None) -> int:
         config.cameras = cams
         config.model.dtype = dtype
         config.batch_size = args.batch
-        pdef = build_policy(config)
-        example = zeros_batch(config, 1)
-        abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
-        tx = make_optimizer(config, pdef.trainable(abstract))
-        init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
-        states = [init(jnp.int32(s)) for s in range(num_seeds)]
-        state = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-        rng = np.random.default_rng(0)
-        b = zeros_batch(config, args.batch)
-        batch = {
-            "images": rng.integers(0, 256, b["images"].shape, dtype=np.uint8),
-            "background": rng.integers(0, 256, b["background"].shape, dtype=np.uint8),
-            "qpos": rng.normal(size=b["qpos"].shape).astype(np.float32),
-            "actions": rng.normal(size=b["actions"].shape).astype(np.float32),
-            "is_pad": np.zeros(b["is_pad"].shape, bool),
-        }
-        batch = jax.device_put({k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in batch.items()})
-        step = jax.jit(jax.vmap(make_train_step(pdef, tx, stats)), donate_argnums=0)
-        return state, batch, step
+        one_step, state, batch = seed_stacked_train_setup(config, num_seeds, args.batch)
+        step = jax.jit(jax.vmap(one_step), donate_argnums=0)
+        return jax.device_put(state), jax.device_put(batch), step
 
     def measure(dtype: str, num_seeds: int) -> dict:
         state, batch, step = setup(dtype, num_seeds)
