@@ -16,7 +16,7 @@ mkdir -p "$RES"
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity soak)
-# SIM_BATCH: env batch sizes of the sim step (default 1024,4096).
+# SIM_BATCH: env batch sizes of the sim step (default 1024,4096). LATENCY_MODELS: models of the latency step.
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
 
@@ -40,7 +40,7 @@ for s in "${steps[@]}"; do
   case $s in
     latency) if [ "$QUICK" = 1 ]; then run_step latency 100 python bench/latency.py --models wavelet1,act1 \
                --repeats 40 --warmup 5 --batches 8 --out "$RES/latency_${GPU}.json"
-             else run_step latency 140 python bench/latency.py --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_${GPU}.json"; fi ;;
+             else run_step latency 140 python bench/latency.py --models "${LATENCY_MODELS:-wavelet1,act1,wavelet2,act2}" --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_${GPU}.json"; fi ;;
     sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
            --parts $([ "$QUICK" = 1 ] && echo combined || echo combined,render,physics) --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
            --seconds 1.5 --out "$RES/sim_throughput_${GPU}.json" ;;

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -51,7 +52,12 @@ def main(argv=None) -> int:
         return jax.device_put(state), jax.device_put(batch), step
 
     def measure(dtype: str, num_seeds: int) -> dict:
+        t0 = time.perf_counter()
         state, batch, step = setup(dtype, num_seeds)
+        t1 = time.perf_counter()
+        step = step.lower(state, batch).compile()  # compiled ahead, so its time is reported apart
+        t2 = time.perf_counter()
+        tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
         holder = [state]
 
         def run():
@@ -59,7 +65,7 @@ def main(argv=None) -> int:
             jax.block_until_ready(m["loss"])
 
         t = time_fn(run, warmup=2, repeats=args.repeats)
-        return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"])
+        return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1)
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "dtypes": {}, "seeds": {}}
