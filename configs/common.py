@@ -58,7 +58,7 @@ def model_config() -> ml_collections.ConfigDict:
     # Compute.
     c.dtype = "float32"  # bfloat16 on GPU; parameters stay float32
     c.remat = False  # rematerialise transformer layers
-    c.scan_layers = True  # nn.scan over identical layers (one compiled body); False unrolls them
+    c.scan_layers = True  # layer parameters stacked under `layers` (an unrolled nn.scan); False: layers_i
     return c
 
 

@@ -93,7 +93,7 @@ class PolicyConfig(ModelConfigMixin):
     # Compute.
     dtype: str = "float32"  # compute dtype; parameters are always float32
     remat: bool = False  # rematerialise transformer layers (saves activation memory)
-    scan_layers: bool = True  # nn.scan identical transformer layers (False: unrolled, layers_i)
+    scan_layers: bool = True  # stacked layer parameters under `layers` (unrolled scan); False: layers_i
 
     def __post_init__(self):
         # Lists (from JSON / ConfigDict) become tuples so the config stays hashable.

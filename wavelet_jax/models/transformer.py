@@ -149,7 +149,7 @@ class DecoderLayer(nn.Module):
 def _run_layers(layer_cls, num_layers: int, scan: bool, remat: bool, args: tuple, x, context):
     """Apply ``num_layers`` copies of ``layer_cls(*args)`` to ``x`` (each also gets ``context``).
 
-    ``scan=True``: one ``nn.scan`` over the layers (compiled once; parameters stacked under
+    ``scan=True``: one fully unrolled ``nn.scan`` over the layers (parameters stacked under
     ``layers`` on a leading axis). ``scan=False``: a Python loop (``layers_0``, ``layers_1``, ...), which
     lets XLA fuse across layers and avoids a loop for shallow stacks. Must be called inside a
     compact method.
@@ -162,6 +162,10 @@ def _run_layers(layer_cls, num_layers: int, scan: bool, remat: bool, args: tuple
             split_rngs={"params": True, "dropout": True},
             in_axes=nn.broadcast,  # the context (memory, mask) is shared by all layers
             length=num_layers,
+            # Fully unrolled: the stacked-parameter layout stays, but there is no device loop (on a
+            # GPU each loop iteration waits on the host for its condition, which costs more than a
+            # small layer at batch 1), and XLA may fuse across layers.
+            unroll=num_layers,
         )
         x, _ = stack(*args, name="layers")(x, context)
         return x
