@@ -35,6 +35,7 @@ def machine() -> dict:
         "jax": jax.__version__,
         # Other processes may share a CPU machine; the load average says how much of it this run had.
         "load_average_1m_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     try:
         import mujoco

@@ -5,7 +5,7 @@
 #
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
-# Steps: latency sim train record backbones loader eval parity soak (train and eval get 400 s each:
+# Steps: latency sim simloops train record backbones loader eval parity soak (train and eval get 400 s each:
 # on one H100 their 480x640 compiles outlasted 130 s and 170 s). Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
@@ -44,6 +44,11 @@ for s in "${steps[@]}"; do
     sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
            --parts $([ "$QUICK" = 1 ] && echo combined || echo combined,render,physics) --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
            --seconds 1.5 --out "$RES/sim_throughput_${GPU}.json" ;;
+    # simloops: the sim step with loops (MJX solver, substeps) lowered into CUDA graphs, so their
+    # iterations do not wait on the host for each condition.
+    simloops) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" run_step simloops 150 \
+           python bench/sim_throughput.py --parts combined,physics --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
+           --seconds 1.5 --out "$RES/sim_throughput_${GPU}_cmdbuf_loops.json" ;;
     train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/train_throughput.py --image 480x640 \
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
              --out "$RES/train_throughput_${GPU}.json" ;;
