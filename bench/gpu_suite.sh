@@ -17,6 +17,7 @@ export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_
 steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity soak)
 # SIM_BATCH: env batch sizes of the sim step (default 1024,4096). LATENCY_MODELS: models of the latency step.
+# SIM_PHYSICS: scene.Physics overrides of the sim steps (K=V,...; also names their result files).
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
 
@@ -43,12 +44,12 @@ for s in "${steps[@]}"; do
              else run_step latency 140 python bench/latency.py --models "${LATENCY_MODELS:-wavelet1,act1,wavelet2,act2}" --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_${GPU}.json"; fi ;;
     sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
            --parts $([ "$QUICK" = 1 ] && echo combined || echo combined,render,physics) --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
-           --seconds 1.5 --out "$RES/sim_throughput_${GPU}.json" ;;
+           --seconds 1.5 --physics "${SIM_PHYSICS:-}" --out "$RES/sim_throughput_${GPU}${SIM_PHYSICS:+_$SIM_PHYSICS}.json" ;;
     # simloops: the sim step with loops (MJX solver, substeps) lowered into CUDA graphs, so their
     # iterations do not wait on the host for each condition.
     simloops) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" run_step simloops 150 \
            python bench/sim_throughput.py --parts combined,physics --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
-           --seconds 1.5 --out "$RES/sim_throughput_${GPU}_cmdbuf_loops.json" ;;
+           --seconds 1.5 --physics "${SIM_PHYSICS:-}" --out "$RES/sim_throughput_${GPU}_cmdbuf_loops${SIM_PHYSICS:+_$SIM_PHYSICS}.json" ;;
     train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/train_throughput.py --image 480x640 \
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
              --out "$RES/train_throughput_${GPU}.json" ;;

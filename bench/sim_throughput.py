@@ -170,7 +170,7 @@ def bench_env(args, results, part: str):
     """physics (no camera) or combined (one camera rendered every step) control steps/s."""
     h, w = args.res[0]
     overrides = dict(image_size=(h, w), cameras=(args.camera,) if part == "combined" else ())
-    env, why = _try_make_env(args.task, **overrides)
+    env, why = _try_make_env(args.task, **overrides, **args.physics)
     if env is None:
         results.append({"part": part, "skipped": why})
         tqdm.write(f"{part}: skipped ({why})")
@@ -207,6 +207,7 @@ def bench_env(args, results, part: str):
             "compile_s": compile_s,
             "timed_calls": n,
             "steps_per_call": steps,
+            "physics_overrides": dict(args.physics),
         }
         results.append(row)
         tqdm.write(
@@ -226,6 +227,22 @@ def parse_res(text: str) -> list[tuple[int, int]]:
     return out
 
 
+def parse_physics(text: str) -> dict:
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise argparse.ArgumentTypeError(f"--physics item {item!r} is not KEY=VALUE")
+        try:
+            out[key] = int(value)
+        except ValueError:
+            try:
+                out[key] = float(value)
+            except ValueError:
+                out[key] = value
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="JSON file to write")
@@ -239,6 +256,8 @@ def main(argv=None):
     p.add_argument("--method", choices=("scan", "reduce"), default="scan", help="Renderer method")
     p.add_argument("--seconds", type=float, default=2.0, help="minimum timed seconds per measurement")
     p.add_argument("--steps-per-call", type=int, default=10, help="control steps per jitted call (lax.scan)")
+    p.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
+                   help="scene.Physics fields to override in the physics and combined parts, e.g. iterations=4,ls_iterations=4")
     p.add_argument("--max-pixels", type=float, default=3.2e8,
                    help="skip render sizes with batch*H*W above this (device memory)")
     args = p.parse_args(argv)
