@@ -32,6 +32,10 @@ run_step() {  # name limit_s command...
   tail -n 15 "$RES/$name.log"
   bundle
 }
+sim_step() {  # name limit parts file-suffix: bench/sim_throughput.py at 120x160
+  run_step "$1" "$2" python bench/sim_throughput.py --parts "$3" --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
+    --seconds 1.5 --physics "${SIM_PHYSICS:-}" --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}.json"
+}
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$RES/nvidia_smi.txt" 2>&1
 # Result files are named after the card (h100, h200, ...), so numbers from different cards never mix.
@@ -42,14 +46,12 @@ for s in "${steps[@]}"; do
     latency) if [ "$QUICK" = 1 ]; then run_step latency 100 python bench/latency.py --models wavelet1,act1 \
                --repeats 40 --warmup 5 --batches 8 --out "$RES/latency_${GPU}.json"
              else run_step latency 140 python bench/latency.py --models "${LATENCY_MODELS:-wavelet1,act1,wavelet2,act2}" --repeats 100 --warmup 5 --batches 32 --out "$RES/latency_${GPU}.json"; fi ;;
-    sim) run_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) python bench/sim_throughput.py \
-           --parts $([ "$QUICK" = 1 ] && echo combined || echo combined,render,physics) --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
-           --seconds 1.5 --physics "${SIM_PHYSICS:-}" --out "$RES/sim_throughput_${GPU}${SIM_PHYSICS:+_$SIM_PHYSICS}.json" ;;
+    sim) sim_step sim $([ "$QUICK" = 1 ] && echo 100 || echo 150) \
+           $([ "$QUICK" = 1 ] && echo combined || echo combined,render,physics) "" ;;
     # simloops: the sim step with loops (MJX solver, substeps) lowered into CUDA graphs, so their
     # iterations do not wait on the host for each condition.
-    simloops) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" run_step simloops 150 \
-           python bench/sim_throughput.py --parts combined,physics --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
-           --seconds 1.5 --physics "${SIM_PHYSICS:-}" --out "$RES/sim_throughput_${GPU}_cmdbuf_loops${SIM_PHYSICS:+_$SIM_PHYSICS}.json" ;;
+    simloops) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
+           sim_step simloops 150 combined,physics _cmdbuf_loops ;;
     train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/train_throughput.py --image 480x640 \
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
              --out "$RES/train_throughput_${GPU}.json" ;;

@@ -228,18 +228,15 @@ def parse_res(text: str) -> list[tuple[int, int]]:
 
 
 def parse_physics(text: str) -> dict:
+    """"iterations=4,solver=CG" -> {"iterations": 4, "solver": "CG"} (scalar scene.Physics fields)."""
+    from wavelet_jax.summary import _parse_value
+
     out = {}
     for item in filter(None, text.split(",")):
         key, sep, value = item.partition("=")
         if not sep:
             raise argparse.ArgumentTypeError(f"--physics item {item!r} is not KEY=VALUE")
-        try:
-            out[key] = int(value)
-        except ValueError:
-            try:
-                out[key] = float(value)
-            except ValueError:
-                out[key] = value
+        out[key] = _parse_value(value)
     return out
 
 
@@ -257,7 +254,7 @@ def main(argv=None):
     p.add_argument("--seconds", type=float, default=2.0, help="minimum timed seconds per measurement")
     p.add_argument("--steps-per-call", type=int, default=10, help="control steps per jitted call (lax.scan)")
     p.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
-                   help="scene.Physics fields to override in the physics and combined parts, e.g. iterations=4,ls_iterations=4")
+                   help="scalar scene.Physics fields to override in the physics and combined parts, e.g. iterations=4,ls_iterations=4")
     p.add_argument("--max-pixels", type=float, default=3.2e8,
                    help="skip render sizes with batch*H*W above this (device memory)")
     args = p.parse_args(argv)

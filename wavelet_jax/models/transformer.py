@@ -149,9 +149,9 @@ class DecoderLayer(nn.Module):
 def _run_layers(layer_cls, num_layers: int, scan: bool, remat: bool, args: tuple, x, context):
     """Apply ``num_layers`` copies of ``layer_cls(*args)`` to ``x`` (each also gets ``context``).
 
-    ``scan=True``: one fully unrolled ``nn.scan`` over the layers (parameters stacked under
-    ``layers`` on a leading axis). ``scan=False``: a Python loop (``layers_0``, ``layers_1``, ...), which
-    lets XLA fuse across layers and avoids a loop for shallow stacks. Must be called inside a
+    Both forms compute the same unrolled program and differ only in the parameter layout:
+    ``scan=True``: one fully unrolled ``nn.scan`` (parameters stacked under ``layers`` on a leading
+    axis); ``scan=False``: a Python loop (``layers_0``, ``layers_1``, ...). Must be called inside a
     compact method.
     """
     cls = nn.remat(layer_cls) if remat else layer_cls
