@@ -3,6 +3,7 @@ seed-stacked train-step set-up of the training benchmarks."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -102,3 +103,17 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int):
     }
     host_batch = {k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in one.items()}
     return make_train_step(pdef, tx, stats), state, host_batch
+
+
+def parse_physics(text: str) -> dict:
+    """The --physics argument of the sim benches: "iterations=4,solver=CG" -> {"iterations": 4,
+    "solver": "CG"} (scalar scene.Physics fields, passed to envs.make as overrides)."""
+    from wavelet_jax.summary import _parse_value
+
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise argparse.ArgumentTypeError(f"--physics item {item!r} is not KEY=VALUE")
+        out[key] = _parse_value(value)
+    return out

@@ -25,12 +25,12 @@ import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 import envs  # noqa: E402
-from bench.common import machine, write_result  # noqa: E402
+from bench.common import machine, parse_physics, write_result  # noqa: E402
 from envs import record, scripted  # noqa: E402
 
 
-def run_task(task: str, episodes: int, batch: int, seed: int) -> dict:
-    env = envs.make(task, render=False)
+def run_task(task: str, episodes: int, batch: int, seed: int, physics: dict | None = None) -> dict:
+    env = envs.make(task, render=False, **(physics or {}))
     rollout = jax.jit(scripted.make_rollout(env, record=False))
     n_batches = math.ceil(episodes / batch)
     t0 = time.perf_counter()
@@ -74,17 +74,19 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=100, help="episodes (seeds) per task")
     p.add_argument("--batch", type=int, default=25, help="episodes per jitted rollout")
     p.add_argument("--seed", type=int, default=0, help="seed of the attempt sequence")
+    p.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
+                   help="scalar scene.Physics fields to override, e.g. timestep=0.01 (default: the tuned scene)")
     p.add_argument("--out", default=None, help="JSON path (default bench/results/scripted_success_<backend>.json)")
     args = p.parse_args(argv)
     out = args.out or os.path.join("bench", "results", f"scripted_success_{jax.default_backend()}.json")
     result = {
         "benchmark": "scripted_success",
         "machine": machine(),
-        "settings": {"episodes": args.episodes, "batch": args.batch, "seed": args.seed},
+        "settings": {"episodes": args.episodes, "batch": args.batch, "seed": args.seed, "physics_overrides": args.physics},
         "tasks": {},
     }
     for task in args.tasks.split(","):
-        r = run_task(task, args.episodes, args.batch, args.seed)
+        r = run_task(task, args.episodes, args.batch, args.seed, args.physics)
         result["tasks"][task] = r
         rates = ", ".join(f"{n} {100 * v:.0f}%" for n, v in r["stage_success_rate"].items())
         print(f"{task}: {rates}; all stages {100 * r['success_rate']:.0f}% ({r['run_s']:.0f} s + compile {r['compile_s']:.0f} s)")

@@ -30,7 +30,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import machine, write_result  # noqa: E402
+from bench.common import machine, parse_physics, write_result  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -224,19 +224,6 @@ def parse_res(text: str) -> list[tuple[int, int]]:
         except ValueError:
             raise argparse.ArgumentTypeError(f"resolution {item!r} is not HxW (e.g. 120x160)") from None
         out.append((h, w))
-    return out
-
-
-def parse_physics(text: str) -> dict:
-    """"iterations=4,solver=CG" -> {"iterations": 4, "solver": "CG"} (scalar scene.Physics fields)."""
-    from wavelet_jax.summary import _parse_value
-
-    out = {}
-    for item in filter(None, text.split(",")):
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise argparse.ArgumentTypeError(f"--physics item {item!r} is not KEY=VALUE")
-        out[key] = _parse_value(value)
     return out
 
 

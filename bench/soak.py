@@ -21,7 +21,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, parse_physics  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -53,7 +53,7 @@ def random_walk_chunk(env, steps: int, rho: float, sigma: float, gripper_sigma: 
 
 
 def soak_task(task: str, n_envs: int, n_steps: int, chunk: int, seed: int, tolerance: float, args) -> dict:
-    env = envs.make(task, render=False)
+    env = envs.make(task, render=False, **args.physics)
     run = jax.jit(jax.vmap(random_walk_chunk(env, chunk, args.rho, args.sigma, args.gripper_sigma)))
     reset = jax.jit(jax.vmap(env.reset))
     key_reset, key_walk = jax.random.split(jax.random.PRNGKey(seed))
@@ -121,6 +121,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sigma", type=float, default=0.05, help="joint noise per step, rad (default 0.05)")
     parser.add_argument("--gripper-sigma", type=float, default=0.1, help="gripper noise per step (default 0.1)")
     parser.add_argument("--tolerance", type=float, default=0.002, help="allowed drift of untouched objects, m (default 0.002)")
+    parser.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
+                        help="scalar scene.Physics fields to override, e.g. timestep=0.01 (default: the tuned scene)")
     parser.add_argument("--out", default=None, help="JSON path (default bench/results/soak_<backend>.json)")
     args = parser.parse_args(argv)
 

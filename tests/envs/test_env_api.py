@@ -85,3 +85,19 @@ def test_background_hides_the_objects_and_carries_the_occlusion(rendered):
         # Elsewhere the background is the image without the cube.
         same = (np.abs(img - bg).max(-1) == 0) | black | red(img)
         assert same.mean() > 0.97, cam
+
+
+def test_bench_physics_overrides_reach_the_scene():
+    """The sim benches' --physics K=V,... becomes envs.make overrides; bad items fail clearly."""
+    import argparse
+
+    from bench.common import parse_physics
+
+    over = parse_physics("timestep=0.01,ls_iterations=3,solver=CG")
+    assert over == {"timestep": 0.01, "ls_iterations": 3, "solver": "CG"}
+    env = envs.make("transfer_cube", render=False, **over)
+    assert env.n_substeps == 5 and env.mj_model.opt.ls_iterations == 3
+    with pytest.raises(argparse.ArgumentTypeError, match="'timestep'"):
+        parse_physics("timestep")
+    with pytest.raises(TypeError, match="unknown override"):
+        envs.make("transfer_cube", render=False, **parse_physics("substeps=2"))
