@@ -18,6 +18,7 @@ steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity soak)
 # SIM_BATCH: env batch sizes of the sim step (default 1024,4096). LATENCY_MODELS: models of the latency step.
 # SIM_PHYSICS: scene.Physics overrides of the sim steps (K=V,...; also names their result files).
+# EVAL_RES: resolutions of the eval step (default 120x160,480x640; also names its result file).
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
 
@@ -62,7 +63,8 @@ for s in "${steps[@]}"; do
     loader) run_step loader 60 python bench/loader_throughput.py --sizes 240x320,480x640 --workers 0,4,8 \
               --memory --out "$RES/loader_throughput_${GPU}.json" ;;
     eval) run_step eval $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/eval_throughput.py \
-            --res $([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640) --out "$RES/eval_throughput_${GPU}.json" ;;
+            --res "${EVAL_RES:-$([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640)}" \
+            --out "$RES/eval_throughput_${GPU}${EVAL_RES:+_$EVAL_RES}.json" ;;
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
               -k "torchvision" -p no:cacheprovider ;;
     soak) run_step soak 170 python bench/soak.py --envs 64 --steps 1000 --chunk 100 --out "$RES/soak_${GPU}.json" ;;
