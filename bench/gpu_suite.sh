@@ -18,9 +18,11 @@ steps=("$@")
 [ ${#steps[@]} -eq 0 ] && steps=(latency sim train record backbones loader eval parity soak)
 # SIM_BATCH: env batch sizes of the sim step (default 1024,4096). LATENCY_MODELS: models of the latency step.
 # SIM_PHYSICS: scene.Physics overrides of the sim steps (K=V,...; also names their result files).
+# SIM_TASKS: tasks of the sim steps (default insertion, the costliest on the GPU so far; comma list).
 # EVAL_RES: resolutions of the eval step (default 120x160,480x640; also names its result file).
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
+SIM_TASKS=${SIM_TASKS:-insertion}
 
 bundle() { tar -czf "$OUT/gpu_results.tar.gz" -C "$OUT" results; }
 run_step() {  # name limit_s command...
@@ -33,9 +35,14 @@ run_step() {  # name limit_s command...
   tail -n 15 "$RES/$name.log"
   bundle
 }
-sim_step() {  # name limit parts file-suffix: bench/sim_throughput.py at 120x160
-  run_step "$1" "$2" python bench/sim_throughput.py --parts "$3" --batch "${SIM_BATCH:-1024,4096}" --res 120x160 \
-    --seconds 1.5 --physics "${SIM_PHYSICS:-}" --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}.json"
+sim_step() {  # name limit parts file-suffix: bench/sim_throughput.py at 120x160, per task of SIM_TASKS
+  local task tag
+  for task in ${SIM_TASKS//,/ }; do
+    tag=$([ "$task" = insertion ] || echo "_$task")  # insertion keeps the historical file names
+    run_step "$1$tag" "$2" python bench/sim_throughput.py --task "$task" --parts "$3" --batch "${SIM_BATCH:-1024,4096}" \
+      --res 120x160 --seconds 1.5 --physics "${SIM_PHYSICS:-}" \
+      --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}$tag.json"
+  done
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$RES/nvidia_smi.txt" 2>&1
