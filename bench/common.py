@@ -108,12 +108,12 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int):
 def parse_physics(text: str) -> dict:
     """The --physics argument of the sim benches: "iterations=4,solver=CG" -> {"iterations": 4,
     "solver": "CG"} (scalar scene.Physics fields, passed to envs.make as overrides)."""
-    from wavelet_jax.summary import _parse_value
+    from wavelet_jax.summary import parse_value
 
     out = {}
     for item in filter(None, text.split(",")):
         key, sep, value = item.partition("=")
         if not sep:
             raise argparse.ArgumentTypeError(f"--physics item {item!r} is not KEY=VALUE")
-        out[key] = _parse_value(value)
+        out[key] = parse_value(value)
     return out

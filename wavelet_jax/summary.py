@@ -111,7 +111,8 @@ def summarize(cfg: PolicyConfig) -> dict[str, Any]:
     }
 
 
-def _parse_value(text: str):
+def parse_value(text: str):
+    """A command-line value: true/false -> bool, then int, then float, else the text itself."""
     low = text.lower()
     if low in ("true", "false"):
         return low == "true"
@@ -152,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         if "=" not in item:
             parser.error(f"--set {item!r}: expected KEY=VALUE")
         key, value = item.split("=", 1)
-        d[key] = _parse_value(value)
+        d[key] = parse_value(value)
     try:
         cfg = PolicyConfig.from_dict(d)
     except (TypeError, ValueError) as e:
