@@ -54,25 +54,41 @@ def test_run_outputs_and_resume(run_s2, data_dir):
         np.testing.assert_array_equal(a, b)
 
 
+def _train_losses(workdir):
+    rows = [json.loads(l) for l in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if r["split"] == "train"}
+
+
 @pytest.mark.parametrize("seed_axis", ["map", "vmap"])
 def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axis):
     # Each seed's data stream, init and dropout keys depend on its own seed alone. With
     # seed_axis="map" every seed runs the single-seed program: bit-identical. Vmapped seeds batch
-    # the convolutions (grouped) and matmuls, whose float32 rounding differs at ~1e-7; Adam turns
-    # that into parameter differences of at most ~2e-5 after 4 steps at lr 3e-4 (measured), which
-    # is below a tenth of one step's size (lr) but above 1e-6.
-    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, seed_axis=seed_axis)
+    # the convolutions (grouped) and matmuls, whose float32 rounding differs at ~1e-7: every
+    # step's loss agrees to 1e-6 (relative; measured <= 1.2e-7), and Adam turns the rounding into
+    # parameter differences of at most ~2e-5 after 4 steps at lr 3e-4 (measured), below a tenth
+    # of one step's size (lr).
+    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis)
     train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "both")
     both = final_params(tmp_path / "both")
+    both_losses = _train_losses(tmp_path / "both")
+    assert sorted(both_losses) == [1, 2, 3, 4]
     for i, seed in enumerate((0, 1)):
         wd = tmp_path / f"seed{seed}"
         train_and_evaluate(tiny_config(data_dir, seed=seed, num_seeds=1, **cfg), wd)
         single = final_params(wd)
+        single_losses = _train_losses(wd)
+        assert sorted(single_losses) == sorted(both_losses)
+        got = [both_losses[s][i] for s in sorted(both_losses)]
+        want = [single_losses[s][0] for s in sorted(both_losses)]
         for a, b in zip(_leaves(jax.tree.map(lambda x: x[i], both)), _leaves(jax.tree.map(lambda x: x[0], single))):
             if seed_axis == "map":
                 np.testing.assert_array_equal(a, b)
             else:
                 np.testing.assert_allclose(a, b, rtol=0, atol=5e-5)
+        if seed_axis == "map":
+            assert got == want
+        else:
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=0)
 
 
 def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_path):
