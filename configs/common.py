@@ -230,28 +230,20 @@ def _apply_smoke(c: ml_collections.ConfigDict) -> None:
 def _apply_cpu(c: ml_collections.ConfigDict) -> None:
     """Sized for a 2-core CPU (about an hour) while still learning the task: 96x128, narrow CNNs."""
     c.image_size = (96, 128)
+    c.model.backbone_width = 16
     if c.policy == "act":
         # d = 512 with ff 3200 costs seconds per step here; a quarter-width ACT trains in about an hour.
-        c.model.backbone_width = 16
         c.model.d_model = 256
         c.model.ff_dim = 1024
-        c.batch_size = 16
-        c.num_steps = 6_000
         c.optim.lr = 1e-4
-        c.data.episodes = 50
-        c.data.record_batch = 25
-        c.log_every = 50
-        c.val_every = 500
-        c.checkpoint_every = 500
-        return
-    c.model.backbone_width = 16
-    c.model.bg_width_mult = 0.5
-    c.model.bg_depth_mult = 0.5
-    c.model.ff_dim = 512
-    c.model.token_dim = 128
+    else:
+        c.model.bg_width_mult = 0.5
+        c.model.bg_depth_mult = 0.5
+        c.model.ff_dim = 512
+        c.model.token_dim = 128
+        c.optim.lr = 2e-4
     c.batch_size = 16
     c.num_steps = 6_000
-    c.optim.lr = 2e-4
     c.data.episodes = 50
     c.data.record_batch = 25
     c.log_every = 50
