@@ -289,7 +289,7 @@ def _sds(shape, dtype=jnp.uint8):
 @pytest.mark.parametrize(
     "images,qpos,match",
     [
-        ((2, 1, 48, 64, 3), (2, 14), r"image size 48x64 .* image_size 64x64"),
+        ((2, 1, 48, 64, 3), (2, 14), r"image size 48x64 .* PolicyConfig.image_size 64x64"),
         ((2, 2, 64, 64, 3), (2, 14), r"2 cameras .* num_cameras = 1"),
         ((2, 64, 64, 3), (2, 14), r"\[B, C, H, W, 3\]"),
         ((2, 1, 64, 64, 3), (2, 12), r"qpos has shape \(2, 12\); expected \[B, qpos_dim\] = \[2, 14\]"),

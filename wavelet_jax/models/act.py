@@ -206,24 +206,6 @@ class DetrDecoder(nn.Module):
 # --------------------------------------------------------------------------------------------------
 
 
-def _check_images(x, cfg: ACTConfig, what: str) -> None:
-    shape = tuple(x.shape)
-    h, w = cfg.image_size
-    if len(shape) != 5:
-        raise ValueError(f"{what} must have shape [B, C, H, W, 3] = [B, {cfg.num_cameras}, {h}, {w}, 3], got {shape}")
-    if shape[1] != cfg.num_cameras:
-        raise ValueError(f"{what} has {shape[1]} cameras (shape {shape}); the ACT config expects num_cameras = {cfg.num_cameras}")
-    if shape[2:4] != (h, w):
-        raise ValueError(f"{what} image size {shape[2]}x{shape[3]} (shape {shape}) does not match the ACT config's image_size {h}x{w}")
-    if shape[4] != 3:
-        raise ValueError(f"{what} must have 3 colour channels last, got shape {shape}")
-
-
-def _check_qpos(qpos, cfg: ACTConfig, batch: int) -> None:
-    if tuple(qpos.shape) != (batch, cfg.qpos_dim):
-        raise ValueError(f"qpos has shape {tuple(qpos.shape)}; expected [B, qpos_dim] = [{batch}, {cfg.qpos_dim}]")
-
-
 class ACT(nn.Module):
     """ACT baseline. ``init(rngs, images, qpos, actions, is_pad)``; see the module docstring.
 
@@ -325,9 +307,9 @@ class ACT(nn.Module):
         judges the policy that is deployed (mu and logvar are still returned for the KL).
         """
         cfg = self.cfg
-        _check_images(images, cfg, "images")
+        cfg.check_images(images, "images")
         b = images.shape[0]
-        _check_qpos(qpos, cfg, b)
+        cfg.check_qpos(qpos, b)
         mu, logvar = self.posterior(qpos, actions, is_pad, train=train)
         if train:
             eps = jax.random.normal(self.make_rng("latent"), mu.shape, jnp.float32)
@@ -347,9 +329,9 @@ class ACT(nn.Module):
     def act(self, images: jax.Array, qpos: jax.Array, memory: jax.Array | None = None) -> jax.Array:
         """One control step with the prior mean z = 0 (deterministic): -> actions ``[B, H, D]``."""
         cfg = self.cfg
-        _check_images(images, cfg, "images")
+        cfg.check_images(images, "images")
         b = images.shape[0]
-        _check_qpos(qpos, cfg, b)
+        cfg.check_qpos(qpos, b)
         if memory is not None and (memory.ndim != 3 or memory.shape[0] != b or memory.shape[1] != 0):
             raise ValueError(
                 f"act: ACT takes an empty memory [B, 0, d] (from encode_world) or None, got shape {tuple(memory.shape)}"

@@ -193,6 +193,25 @@ class ModelConfigMixin:
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"{type(self).__name__}.dropout {self.dropout} must be in [0, 1)")
 
+    def check_images(self, x, what: str) -> None:
+        """``x`` must be ``[B, num_cameras, H, W, 3]`` at this config's image size."""
+        shape = tuple(x.shape)
+        h, w = self.image_size
+        name = type(self).__name__
+        if len(shape) != 5:
+            raise ValueError(f"{what} must have shape [B, C, H, W, 3] = [B, {self.num_cameras}, {h}, {w}, 3], got {shape}")
+        if shape[1] != self.num_cameras:
+            raise ValueError(f"{what} has {shape[1]} cameras (shape {shape}); {name} expects num_cameras = {self.num_cameras}")
+        if shape[2:4] != (h, w):
+            raise ValueError(f"{what} image size {shape[2]}x{shape[3]} (shape {shape}) does not match {name}.image_size {h}x{w}")
+        if shape[4] != 3:
+            raise ValueError(f"{what} must have 3 colour channels last, got shape {shape}")
+
+    def check_qpos(self, qpos, batch: int) -> None:
+        """``qpos`` must be ``[batch, qpos_dim]``."""
+        if tuple(qpos.shape) != (batch, self.qpos_dim):
+            raise ValueError(f"qpos has shape {tuple(qpos.shape)}; expected [B, qpos_dim] = [{batch}, {self.qpos_dim}]")
+
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]):
         """Build from a mapping (e.g. an ml_collections ``ConfigDict``); unknown keys raise."""

@@ -124,25 +124,6 @@ class PolicyConfig(ModelConfigMixin):
         return wavelets.band_lengths(self.horizon, self.levels)
 
 
-def _check_images(x, cfg: PolicyConfig, what: str) -> None:
-    shape = tuple(x.shape)
-    h, w = cfg.image_size
-    if len(shape) != 5:
-        raise ValueError(f"{what} must have shape [B, C, H, W, 3] = [B, {cfg.num_cameras}, {h}, {w}, 3], got {shape}")
-    if shape[1] != cfg.num_cameras:
-        raise ValueError(f"{what} has {shape[1]} cameras (shape {shape}); the config expects num_cameras = {cfg.num_cameras}")
-    if shape[2:4] != (h, w):
-        raise ValueError(f"{what} image size {shape[2]}x{shape[3]} (shape {shape}) does not match the config's image_size {h}x{w}")
-    if shape[4] != 3:
-        raise ValueError(f"{what} must have 3 colour channels last, got shape {shape}")
-
-
-def _check_qpos(qpos, cfg: PolicyConfig, batch: int) -> None:
-    shape = tuple(qpos.shape)
-    if shape != (batch, cfg.qpos_dim):
-        raise ValueError(f"qpos has shape {shape}; expected [B, qpos_dim] = [{batch}, {cfg.qpos_dim}]")
-
-
 class WaveletPolicy(nn.Module):
     """The Wavelet Policy. ``init(rngs, images, qpos, backgrounds)``; see the module docstring.
 
@@ -215,7 +196,7 @@ class WaveletPolicy(nn.Module):
         Without WPM (``use_wpm=False``) returns an empty ``[B, 0, d]`` memory.
         """
         cfg = self.cfg
-        _check_images(backgrounds, cfg, "backgrounds")
+        cfg.check_images(backgrounds, "backgrounds")
         b = backgrounds.shape[0]
         if not cfg.use_wpm:
             return jnp.zeros((b, 0, cfg.d_model), jnp.float32)
@@ -281,9 +262,9 @@ class WaveletPolicy(nn.Module):
         """One control step: ``images [B, C, H, W, 3]``, ``qpos [B, D_q]``, ``memory [B, K, d]``
         (from ``encode_world``; None or ``[B, 0, d]`` without WPM) -> actions ``[B, H, D]`` float32."""
         cfg = self.cfg
-        _check_images(images, cfg, "images")
+        cfg.check_images(images, "images")
         b = images.shape[0]
-        _check_qpos(qpos, cfg, b)
+        cfg.check_qpos(qpos, b)
         dt = cfg.compute_dtype
         k = cfg.memory_tokens if cfg.use_wpm else 0
         if memory is None:
