@@ -228,11 +228,13 @@ def _apply_smoke(c: ml_collections.ConfigDict) -> None:
 
 
 def _apply_cpu(c: ml_collections.ConfigDict) -> None:
-    """Sized for a 2-core CPU (about an hour) while still learning the task: 96x128, narrow CNNs."""
+    """Sized for a 2-core CPU while still learning: 96x128, narrow CNNs. On the 2-core CPU a step
+    takes about 1.5 s (Wavelet Policy) / 0.65 s (ACT); 3000 steps learn Transfer Cube to 70% / 72%
+    Transfer (docs/results.md)."""
     c.image_size = (96, 128)
     c.model.backbone_width = 16
     if c.policy == "act":
-        # d = 512 with ff 3200 costs seconds per step here; a quarter-width ACT trains in about an hour.
+        # d = 512 with ff 3200 costs seconds per step on a 2-core CPU; this narrower ACT 0.65 s.
         c.model.d_model = 256
         c.model.ff_dim = 1024
         c.optim.lr = 1e-4

@@ -7,7 +7,7 @@ Launch (the paper's setting: 480x640, one camera, H = 40, S = 3, 100 demonstrati
 Variants by argument (comma-separated, key=value pairs too):
 
   python train.py --config configs/insertion.py:smoke --workdir /tmp/insertion    # minutes on a CPU
-  python train.py --config configs/insertion.py:cpu --workdir runs/insertion_cpu     # a 2-core CPU run that learns
+  python train.py --config configs/insertion.py:cpu --workdir runs/insertion_cpu     # small models for a 2-core CPU
   python train.py --config configs/insertion.py:act --workdir runs/insertion_act     # the ACT baseline
   python train.py --config configs/insertion.py:no_wpm,num_seeds=10 --workdir runs/insertion_no_wpm
 

@@ -7,7 +7,7 @@ Launch (the paper's setting: 480x640, one camera, H = 40, S = 3, 100 demonstrati
 Variants by argument (comma-separated, key=value pairs too):
 
   python train.py --config configs/stack_two_blocks.py:smoke --workdir /tmp/stack_two_blocks    # minutes on a CPU
-  python train.py --config configs/stack_two_blocks.py:cpu --workdir runs/stack_two_blocks_cpu     # a 2-core CPU run that learns
+  python train.py --config configs/stack_two_blocks.py:cpu --workdir runs/stack_two_blocks_cpu     # small models for a 2-core CPU
   python train.py --config configs/stack_two_blocks.py:act --workdir runs/stack_two_blocks_act     # the ACT baseline
   python train.py --config configs/stack_two_blocks.py:no_wpm,num_seeds=10 --workdir runs/stack_two_blocks_no_wpm
 

@@ -7,7 +7,7 @@ Launch (the paper's setting: 480x640, one camera, H = 40, S = 3, 100 demonstrati
 Variants by argument (comma-separated, key=value pairs too):
 
   python train.py --config configs/transfer_plus.py:smoke --workdir /tmp/transfer_plus    # minutes on a CPU
-  python train.py --config configs/transfer_plus.py:cpu --workdir runs/transfer_plus_cpu     # a 2-core CPU run that learns
+  python train.py --config configs/transfer_plus.py:cpu --workdir runs/transfer_plus_cpu     # small models for a 2-core CPU
   python train.py --config configs/transfer_plus.py:act --workdir runs/transfer_plus_act     # the ACT baseline
   python train.py --config configs/transfer_plus.py:no_wpm,num_seeds=10 --workdir runs/transfer_plus_no_wpm
 
