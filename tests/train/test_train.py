@@ -23,6 +23,14 @@ def data_dir(tmp_path_factory):
     return write_dataset(tmp_path_factory.mktemp("train_data"))
 
 
+def _metrics(workdir):
+    return [json.loads(l) for l in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def _train_losses(workdir):
+    return {r["step"]: r["loss"] for r in _metrics(workdir) if r["split"] == "train"}
+
+
 def _leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
@@ -40,7 +48,7 @@ def test_run_outputs_and_resume(run_s2, data_dir):
     assert (wd / "config.json").exists() and (wd / "summary.json").exists()
     assert sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit())[-1] == 12
     assert any((wd / "best").iterdir())
-    rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
+    rows = _metrics(wd)
     train_rows = [r for r in rows if r["split"] == "train"]
     assert [r["step"] for r in train_rows] == [3, 4, 6, 8, 9, 12]
     assert len(train_rows[0]["loss"]) == 2  # one value per seed
@@ -52,11 +60,6 @@ def test_run_outputs_and_resume(run_s2, data_dir):
     assert again["steps"] == 12
     for a, b in zip(before, _leaves(final_params(wd))):
         np.testing.assert_array_equal(a, b)
-
-
-def _train_losses(workdir):
-    rows = [json.loads(l) for l in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
-    return {r["step"]: r["loss"] for r in rows if r["split"] == "train"}
 
 
 @pytest.mark.parametrize("seed_axis", ["map", "vmap"])
