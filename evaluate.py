@@ -44,13 +44,14 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     if not flags.FLAGS["verbosity"].present:  # orbax's per-save INFO lines would bury the progress bar
         logging.set_verbosity(logging.WARNING)
+    from wavelet_jax.cli import ArgumentValueError, parse_hw
     from wavelet_jax.evaluation.evaluate import EvaluationError, evaluate_scripted, evaluate_workdir, sweep
 
     try:
         if FLAGS.policy == "scripted":
             if not FLAGS.task:
                 raise EvaluationError("--policy scripted needs --task")
-            h, w = (int(v) for v in FLAGS.image.lower().split("x"))
+            h, w = parse_hw(FLAGS.image, "--image")
             cams = ("top",) if FLAGS.cameras is None else tuple(c for c in FLAGS.cameras if c != "none")
             r = evaluate_scripted(FLAGS.task, episodes=FLAGS.episodes, image_size=(h, w), cameras=cams,
                                   video=FLAGS.video, out=FLAGS.out, table_color=FLAGS.table_color,
@@ -70,7 +71,7 @@ def main(argv):
                                  cameras=FLAGS.cameras, episode_length=FLAGS.episode_length)
         else:
             raise EvaluationError("give --workdir, --sweep or --policy scripted --task T")
-    except EvaluationError as e:
+    except (EvaluationError, ArgumentValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     from wavelet_jax.evaluation.report import table_markdown

@@ -26,6 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from bench.common import machine, write_result  # noqa: E402
+from wavelet_jax.cli import hw_list_type  # noqa: E402
 from wavelet_jax.models.efficientnet import EfficientNetB0  # noqa: E402
 from wavelet_jax.models.resnet import ResNet18  # noqa: E402
 
@@ -45,14 +46,14 @@ def _time(fn, args, iters: int) -> tuple[float, float]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", default="480x640", help="comma-separated HxW image sizes (default 480x640)")
+    parser.add_argument("--sizes", type=hw_list_type(), default="480x640", help="comma-separated HxW image sizes (default 480x640)")
     parser.add_argument("--batch", type=int, default=8, help="images per batch (default 8)")
     parser.add_argument("--dtypes", default="float32,bfloat16", help="compute dtypes (default float32,bfloat16)")
     parser.add_argument("--iters", type=int, default=20, help="timed calls per case (default 20)")
     parser.add_argument("--out", default=None, help="JSON path (default bench/results/backbones_<backend>.json)")
     args = parser.parse_args(argv)
 
-    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
+    sizes = args.sizes
     dtypes = [getattr(jnp, name) for name in args.dtypes.split(",")]
     cases = [(arch, hw, dtype, mode) for arch in ("resnet18", "efficientnet_b0") for hw in sizes for dtype in dtypes for mode in ("forward", "train")]
     results = []

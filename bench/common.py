@@ -108,7 +108,7 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int):
 def parse_physics(text: str) -> dict:
     """The --physics argument of the sim benches: "iterations=4,solver=CG" -> {"iterations": 4,
     "solver": "CG"} (scalar scene.Physics fields, passed to envs.make as overrides)."""
-    from wavelet_jax.summary import parse_value
+    from wavelet_jax.cli import parse_value
 
     out = {}
     for item in filter(None, text.split(",")):

@@ -32,17 +32,10 @@ import numpy as np  # noqa: E402
 import envs  # noqa: E402
 from bench.common import machine, time_fn, write_result  # noqa: E402
 from configs import common  # noqa: E402
+from wavelet_jax.cli import hw_list_type  # noqa: E402
 from wavelet_jax.data.stats import NormStats  # noqa: E402
 from wavelet_jax.evaluation.harness import Execution, PolicyController, episode_keys, make_rollout  # noqa: E402
 from wavelet_jax.train.policies import build_policy, zeros_batch  # noqa: E402
-
-
-def parse_res(text: str) -> list[tuple[int, int]]:
-    out = []
-    for item in text.split(","):
-        h, w = (int(v) for v in item.lower().split("x"))
-        out.append((h, w))
-    return out
 
 
 def run_config(task: str, model: str, res: tuple[int, int], cameras: tuple[str, ...], dtype: str):
@@ -96,7 +89,7 @@ def measure(args, res: tuple[int, int]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", type=int, default=100, help="episodes simulated at once")
-    p.add_argument("--res", default="120x160,480x640", help="comma-separated HxW image sizes")
+    p.add_argument("--res", type=hw_list_type(), default="120x160,480x640", help="comma-separated HxW image sizes")
     p.add_argument("--task", default="insertion", choices=envs.TASKS)
     p.add_argument("--cameras", default="top", help="comma-separated cameras")
     p.add_argument("--model", default="full", choices=("full", "tiny"), help="the paper's model or the test preset")
@@ -110,7 +103,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = args.out or os.path.join("bench", "results", f"eval_throughput_{jax.default_backend()}.json")
     result = {"benchmark": "eval_throughput", "machine": machine(), "args": vars(args), "results": []}
-    for res in parse_res(args.res):
+    for res in args.res:
         r = measure(args, res)
         result["results"].append(r)
         print(f"{res[0]}x{res[1]}, {args.envs} envs, {args.model} model: {r['control_steps_per_s']:.1f} control steps/s "

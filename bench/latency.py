@@ -39,6 +39,7 @@ import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from bench.common import machine as _machine, write_result  # noqa: E402
+from wavelet_jax.cli import hw_type  # noqa: E402
 from wavelet_jax.models.act import ACT, ACT_PAPER_PARAMS, ACTConfig  # noqa: E402
 from wavelet_jax.models.common import count_params, trainable_mask  # noqa: E402
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy  # noqa: E402
@@ -62,16 +63,6 @@ def _git_commit() -> str | None:
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image-size {text!r}: expected HxW, e.g. 480x640") from None
-    if h < 32 or w < 32:
-        raise argparse.ArgumentTypeError(f"--image-size {text!r}: both sides must be >= 32 (trunk stride)")
-    return h, w
 
 
 def _list(kind, choices=None):
@@ -259,7 +250,7 @@ def main(argv=None) -> dict:
     p.add_argument("--models", type=_list(str, MODELS), default=list(MODELS), help=f"comma-separated subset of {MODELS}")
     p.add_argument("--dtypes", type=_list(str, ("float32", "bfloat16")), default=["float32", "bfloat16"],
                    help="compute dtypes (parameters stay float32)")
-    p.add_argument("--image-size", type=_size, default=(480, 640), help="HxW of every camera image (default 480x640)")
+    p.add_argument("--image-size", type=hw_type(minimum=32), default=(480, 640), help="HxW of every camera image, each side at least 32, the trunk stride (default 480x640)")
     p.add_argument("--batches", type=_list(int), default=[8, 32], help="batch sizes for throughput (default 8,32)")
     p.add_argument("--repeats", type=int, default=200, help="timed calls at batch 1 (a quarter of that, >= 2, per batch size)")
     p.add_argument("--warmup", type=int, default=10, help="untimed calls after compiling")

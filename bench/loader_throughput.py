@@ -26,6 +26,8 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
+from wavelet_jax.cli import hw_list_type  # noqa: E402
+
 
 def _cpu_model() -> str:
     try:
@@ -101,7 +103,7 @@ def time_memory(d, batch, batches, horizon):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sizes", default="120x160,480x640", help="comma-separated HxW image sizes")
+    p.add_argument("--sizes", type=hw_list_type(), default="120x160,480x640", help="comma-separated HxW image sizes")
     p.add_argument("--workers", default="0,2", help="comma-separated worker-process counts")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--batches", type=int, default=60, help="timed batches per setting")
@@ -117,8 +119,7 @@ def main():
     import jax  # here, not at module level: spawned workers import this module
 
     results = []
-    for size in a.sizes.split(","):
-        H, W = (int(x) for x in size.split("x"))
+    for H, W in a.sizes:
         with tempfile.TemporaryDirectory() as d:
             nbytes = write_dataset(d, a.episodes, a.steps, H, W, a.compression)
             for w in (int(x) for x in a.workers.split(",")):

@@ -31,6 +31,7 @@ from pathlib import Path
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import machine  # noqa: E402
+from wavelet_jax.cli import hw_type  # noqa: E402
 
 TASKS = ("transfer_cube", "insertion", "transfer_plus", "stack_two_blocks")
 METHODS = ("wavelet", "act")
@@ -46,14 +47,6 @@ PAPER = {
         "transfer_plus": (66.7, 57.5, 57.5), "stack_two_blocks": (85.8, 67.3, 50.4),
     },
 }
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"image size must be HxW, e.g. 240x320; got {text!r}") from None
-    return h, w
 
 
 def _list(choices):
@@ -139,7 +132,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=3, help="seeds per method, trained in one vmapped run")
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's, 100k)")
-    p.add_argument("--image", type=_size, default=None, help="camera image HxW (default: the config's; paper: 480x640)")
+    p.add_argument("--image", type=hw_type(), default=None, help="camera image HxW (default: the config's; paper: 480x640)")
     p.add_argument("--episodes", type=int, default=50, help="demonstration episodes per task (paper: 50)")
     p.add_argument("--record-batch", type=int, default=50, help="episodes simulated at once while recording")
     p.add_argument("--eval-episodes", type=int, default=100, help="test episodes per seed")

@@ -38,6 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.common import seed_stacked_train_setup, time_fn, write_result  # noqa: E402
+from wavelet_jax.cli import parse_hw  # noqa: E402
 
 FAKE_DEVICE_NOTE = (
     "CPU fake devices (--xla_force_host_platform_device_count) all share the same CPU cores, so "
@@ -57,7 +58,7 @@ def _config(args):
 
     c = common.get_config("insertion", "smoke" if args.tiny else None)
     if args.image:
-        c.image_size = tuple(int(v) for v in args.image.lower().split("x"))
+        c.image_size = parse_hw(args.image, "--image")
     c.model.dtype = args.dtype
     return c
 

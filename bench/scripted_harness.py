@@ -28,6 +28,7 @@ import jax  # noqa: E402
 
 import envs  # noqa: E402
 from bench.common import machine, write_result  # noqa: E402
+from wavelet_jax.cli import parse_hw  # noqa: E402
 from wavelet_jax.evaluation.evaluate import evaluate_scripted  # noqa: E402
 
 
@@ -72,7 +73,7 @@ def main(argv=None) -> int:
     if args.image == "none":
         image, cameras = (120, 160), ()
     else:
-        image, cameras = tuple(int(v) for v in args.image.lower().split("x")), ("top",)
+        image, cameras = parse_hw(args.image, "--image"), ("top",)
     result = {
         "benchmark": "scripted_harness",
         "machine": machine(),

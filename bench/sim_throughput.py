@@ -39,6 +39,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from envs.render import Renderer, model_geom_rgba  # noqa: E402
+from wavelet_jax.cli import hw_list_type  # noqa: E402
 
 
 def synthetic_scene_xml(n: int = 40, seed: int = 0) -> str:
@@ -216,23 +217,12 @@ def bench_env(args, results, part: str):
         )
 
 
-def parse_res(text: str) -> list[tuple[int, int]]:
-    out = []
-    for item in text.split(","):
-        try:
-            h, w = (int(x) for x in item.lower().split("x"))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"resolution {item!r} is not HxW (e.g. 120x160)") from None
-        out.append((h, w))
-    return out
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--parts", default="render,physics,combined", help="comma list of render, physics, combined")
     p.add_argument("--batch", default="1,8,64", help="comma list of batch sizes (number of envs)")
-    p.add_argument("--res", type=parse_res, default=parse_res("120x160,240x320,480x640"),
+    p.add_argument("--res", type=hw_list_type(), default="120x160,240x320,480x640",
                    help="comma list of HxW; the first one is used by the combined part")
     p.add_argument("--task", default="insertion")
     p.add_argument("--camera", default="top")

@@ -18,11 +18,12 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import machine, seed_stacked_train_setup, time_fn, write_result  # noqa: E402
+from wavelet_jax.cli import hw_type  # noqa: E402
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--image", default="480x640", help="HxW of the camera image")
+    p.add_argument("--image", type=hw_type(), default="480x640", help="HxW of the camera image")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--cameras", type=int, default=1)
     p.add_argument("--dtypes", default="float32,bfloat16")
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
 
     from configs import common
 
-    h, w = (int(v) for v in args.image.lower().split("x"))
+    h, w = args.image
     cams = ("top", "angle", "left_wrist", "right_wrist")[: args.cameras]
 
     def setup(dtype: str, num_seeds: int):

@@ -47,6 +47,7 @@ import numpy as np
 
 import envs
 from envs import scene, scripted
+from wavelet_jax.cli import parse_hw
 from wavelet_jax.data import episodes as episodes_lib
 
 LOG_NAME = "record_log.json"
@@ -96,12 +97,9 @@ def _overrides_from_json(text: str) -> dict:
 def parse_image_size(text: str) -> tuple[int, int]:
     """'480x640' -> (480, 640)."""
     try:
-        h, w = (int(v) for v in str(text).lower().split("x"))
-    except ValueError:
-        raise RecordError(f"image size {text!r}: expected HxW, e.g. 480x640") from None
-    if h < 1 or w < 1:
-        raise RecordError(f"image size {text!r}: height and width must be positive")
-    return h, w
+        return parse_hw(text)
+    except ValueError as e:
+        raise RecordError(str(e)) from None
 
 
 def _check_args(task, episodes, batch_size, image_size, cameras, env_overrides):

@@ -14,17 +14,9 @@ import os
 import numpy as np
 from PIL import Image, ImageDraw
 
+from wavelet_jax.cli import hw_type
+
 LABEL_HEIGHT = 14
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image {text!r} is not HxW (e.g. 240x320)") from None
-    if h <= 0 or w <= 0:
-        raise argparse.ArgumentTypeError(f"--image {text!r}: height and width must be positive")
-    return h, w
 
 
 def tile_images(tiles: list[tuple[np.ndarray, str]], columns: int = 4) -> Image.Image:
@@ -66,7 +58,7 @@ def main(argv=None):
     )
     p.add_argument("--task", required=True, help="transfer_cube, insertion, transfer_plus or stack_two_blocks")
     p.add_argument("--out", required=True, help="PNG file to write")
-    p.add_argument("--image", type=parse_size, default=(240, 320), help="tile size HxW (default 240x320)")
+    p.add_argument("--image", type=hw_type(), default=(240, 320), help="tile size HxW (default 240x320)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the reset (object spawn)")
     p.add_argument("--background", action="store_true", help="add the object-free backgrounds after the images")
     p.add_argument("--columns", type=int, default=4, help="tiles per row (default 4)")

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wavelet_jax.cli import parse_hw, parse_value
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
 
 __all__ = ["abstract_variables", "count_params", "param_breakdown", "data_flow_shapes", "summarize", "main"]
@@ -111,19 +112,6 @@ def summarize(cfg: PolicyConfig) -> dict[str, Any]:
     }
 
 
-def parse_value(text: str):
-    """A command-line value: true/false -> bool, then int, then float, else the text itself."""
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m wavelet_jax.summary",
@@ -145,10 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         d["num_cameras"] = args.cameras
     if args.image is not None:
         try:
-            h, w = (int(v) for v in args.image.lower().split("x"))
-        except ValueError:
-            parser.error(f"--image {args.image!r}: expected HxW, e.g. 480x640")
-        d["image_size"] = (h, w)
+            d["image_size"] = parse_hw(args.image, "--image")
+        except ValueError as e:
+            parser.error(str(e))
     for item in args.set:
         if "=" not in item:
             parser.error(f"--set {item!r}: expected KEY=VALUE")

@@ -353,11 +353,15 @@ def test_summary_counts_match_real_init(tiny_cfg, tiny_variables, tmp_path, caps
     assert s["total_params"] == count_params(tiny_variables["params"])
     assert sum(n for name, n in s["modules"] if "/" not in name) == s["total_params"]
     out = tmp_path / "summary.json"
-    assert summary.main(["--preset", "tiny", "--cameras", "2", "--json", str(out)]) == 0
+    assert summary.main(["--preset", "tiny", "--cameras", "2", "--image", "64x96", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "backbones_1" in printed and "actions" in printed
     import json
 
-    assert json.loads(out.read_text())["config"]["num_cameras"] == 2
+    written = json.loads(out.read_text())["config"]
+    assert written["num_cameras"] == 2 and tuple(written["image_size"]) == (64, 96)
     with pytest.raises(SystemExit):
         summary.main(["--set", "horizon=36"])
+    with pytest.raises(SystemExit):
+        summary.main(["--image", "64"])
+    assert "--image '64': expected HxW" in capsys.readouterr().err

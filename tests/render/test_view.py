@@ -1,9 +1,8 @@
 """envs.view: tiling of labelled camera images into one sheet (the env part needs envs.make)."""
 
 import numpy as np
-import pytest
 
-from envs.view import LABEL_HEIGHT, parse_size, tile_images
+from envs.view import LABEL_HEIGHT, tile_images
 
 
 def test_tile_images_places_every_tile_under_its_label():
@@ -17,9 +16,3 @@ def test_tile_images_places_every_tile_under_its_label():
         assert np.all(sheet[y : y + h, x : x + w] == 20 * (i + 1)), i
     # The unused sixth cell stays white.
     assert np.all(sheet[2 * (h + LABEL_HEIGHT) + LABEL_HEIGHT :, w:] == 255)
-
-
-def test_parse_size():
-    assert parse_size("240x320") == (240, 320)
-    with pytest.raises(Exception, match="not HxW"):
-        parse_size("240")

@@ -1,0 +1,54 @@
+"""Parsers for command-line values, shared by train/evaluate, the envs tools and the bench scripts.
+
+Each raises :class:`ArgumentValueError`, whose message names the value: given to argparse as a
+``type=``, the message is printed as it is; anywhere else it is a ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+class ArgumentValueError(ValueError, argparse.ArgumentTypeError):
+    """A command-line value that does not parse; the message names it and says what was expected."""
+
+
+def parse_hw(text: str, name: str = "image size", minimum: int = 1) -> tuple[int, int]:
+    """'480x640' -> (480, 640): a height and width of at least ``minimum`` each. ``name`` (e.g. the
+    flag) starts the error message."""
+    what = f"{name} {text!r}" if name else repr(text)
+    try:
+        h, w = (int(v) for v in str(text).strip().lower().split("x"))
+    except ValueError:
+        raise ArgumentValueError(f"{what}: expected HxW, e.g. 480x640") from None
+    if h < minimum or w < minimum:
+        raise ArgumentValueError(f"{what}: height and width must be at least {minimum}")
+    return h, w
+
+
+def parse_hw_list(text: str, name: str = "image size", minimum: int = 1) -> list[tuple[int, int]]:
+    """'120x160,480x640' -> [(120, 160), (480, 640)]."""
+    return [parse_hw(item, name, minimum) for item in str(text).split(",")]
+
+
+def hw_type(minimum: int = 1):
+    """An argparse ``type=`` for one HxW (argparse names the flag in its message)."""
+    return lambda text: parse_hw(text, "", minimum)
+
+
+def hw_list_type(minimum: int = 1):
+    """An argparse ``type=`` for comma-separated HxW sizes."""
+    return lambda text: parse_hw_list(text, "", minimum)
+
+
+def parse_value(text: str):
+    """A KEY=VALUE value: true/false -> bool, then int, then float, else the text itself."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
