@@ -70,6 +70,22 @@ def test_evaluate_workdir_end_to_end(smoke_workdir, tmp_path):
         assert v["frames"] == EPISODE_LENGTH
         assert frames.std() > 1.0  # a scene, not a blank picture
 
+    # bench/learned_results.py gathers this run and evaluation into the JSON a results table cites.
+    from bench import learned_results
+    from wavelet_jax.models.common import count_params
+    from wavelet_jax.train.checkpoint import load_policy
+
+    g = learned_results.gather({"wp": str(smoke_workdir)}, evals={"wp": str(out)}, notes={"wp": "smoke"})
+    run = g["runs"]["wp"]
+    assert g["task"] == "transfer_cube" and g["dataset"]["image"] == [64, 64]
+    assert run["params"] == count_params(load_policy(smoke_workdir, "latest").variables["params"])
+    assert run["train_steps"] == 4 and list(run["val_l1"]) == ["4"] and len(run["val_l1"]["4"]) == 1
+    assert run["eval"]["table"] == table and run["note"] == "smoke" and run["train_wall_s"] > 0
+    with pytest.raises(learned_results.GatherError, match="match no --run"):
+        learned_results.gather({"wp": str(smoke_workdir)}, notes={"act": "x"})
+    with pytest.raises(learned_results.GatherError, match=f"{tmp_path / 'nowhere' / 'config.json'}: missing"):
+        learned_results.gather({"wp": str(tmp_path / "nowhere")})
+
 
 # --------------------------------------------------------------------------------------------------
 # b. The background encoder runs once per episode.
