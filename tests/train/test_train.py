@@ -56,6 +56,9 @@ def test_run_outputs_and_resume(run_s2, data_dir):
     assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
     # Running again resumes instead of starting over: nothing left to do, parameters unchanged.
     before = _leaves(final_params(wd))
+    # summary.json's parameter count is one seed's (the stored parameters carry a seed axis of 2).
+    assert summary["params"] == sum(x.size for x in before) // 2
+    assert json.loads((wd / "summary.json").read_text())["params"] == summary["params"]
     again = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
     assert again["steps"] == 12
     for a, b in zip(before, _leaves(final_params(wd))):

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from wavelet_jax.data import memory as data_memory
 from wavelet_jax.data import pipeline
 from wavelet_jax.data.stats import load_or_compute_stats, write_json_atomic
+from wavelet_jax.models.common import count_params
 from wavelet_jax.train import checkpoint as ckpt
 from wavelet_jax.train import finetune
 from wavelet_jax.train.config import ConfigError, check_config, config_fingerprint
@@ -203,6 +204,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     pdef = build_policy(config)
     example = zeros_batch(config, 1)
     abstract_vars = jax.eval_shape(pdef.init, jax.random.key(0), example)
+    num_params = count_params(abstract_vars["params"])
+    if jax.process_index() == 0:
+        print(f"{pdef.name} policy: {num_params / 1e6:.2f} M parameters; {S} seed(s) {seeds}, batch {B}, "
+              f"{int(config.num_steps)} steps", flush=True)
     tx = make_optimizer(config, pdef.trainable(abstract_vars))
     pretrained = None
     if config.get("pretrained") is not None and any(config.pretrained.values()):
@@ -407,6 +412,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     summary = {
         "workdir": str(workdir),
+        "params": num_params,
         "steps": step,
         "seeds": seeds,
         "best_val_l1": _host(state.best_val).tolist(),
