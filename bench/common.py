@@ -3,7 +3,6 @@ seed-stacked train-step set-up of the training benchmarks."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -108,12 +107,7 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int):
 def parse_physics(text: str) -> dict:
     """The --physics argument of the sim benches: "iterations=4,solver=CG" -> {"iterations": 4,
     "solver": "CG"} (scalar scene.Physics fields, passed to envs.make as overrides)."""
-    from wavelet_jax.cli import parse_value
+    from wavelet_jax.cli import parse_pairs, parse_value
 
-    out = {}
-    for item in filter(None, text.split(",")):
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise argparse.ArgumentTypeError(f"--physics item {item!r} is not KEY=VALUE")
-        out[key] = parse_value(value)
-    return out
+    pairs = parse_pairs(filter(None, text.split(",")), "--physics item")
+    return {key: parse_value(value) for key, value in pairs.items()}

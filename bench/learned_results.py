@@ -22,20 +22,11 @@ from pathlib import Path
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
 from bench.common import machine, write_result  # noqa: E402
+from wavelet_jax.cli import parse_pairs  # noqa: E402
 
 
 class GatherError(ValueError):
     """A run that cannot be gathered; the message names the file."""
-
-
-def _pairs(items: list[str], flag: str) -> dict[str, str]:
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or not name or not value:
-            raise GatherError(f"{flag} {item!r}: expected NAME=VALUE")
-        out[name] = value
-    return out
 
 
 def _json(path: Path, what: str) -> dict:
@@ -145,8 +136,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="JSON file to write")
     args = p.parse_args(argv)
     try:
-        result = gather(_pairs(args.run, "--run"), _pairs(args.eval, "--eval"), _pairs(args.note, "--note"))
-    except GatherError as e:
+        result = gather(parse_pairs(args.run, "--run"), parse_pairs(args.eval, "--eval"), parse_pairs(args.note, "--note"))
+    except ValueError as e:  # GatherError, or an argument that is not NAME=VALUE
         print(f"error: {e}", file=sys.stderr)
         return 1
     write_result(args.out, result)

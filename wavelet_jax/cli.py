@@ -1,4 +1,4 @@
-"""Parsers for command-line values, shared by train/evaluate, the envs tools and the bench scripts.
+"""Parsers for command-line values (HxW sizes, KEY=VALUE pairs, scalars), shared by train/evaluate, the envs tools and the bench scripts.
 
 Each raises :class:`ArgumentValueError`, whose message names the value: given to argparse as a
 ``type=``, the message is printed as it is; anywhere else it is a ``ValueError``.
@@ -39,6 +39,17 @@ def hw_type(minimum: int = 1):
 def hw_list_type(minimum: int = 1):
     """An argparse ``type=`` for comma-separated HxW sizes."""
     return lambda text: parse_hw_list(text, "", minimum)
+
+
+def parse_pairs(items, name: str) -> dict[str, str]:
+    """["a=1", "b=x=y"] -> {"a": "1", "b": "x=y"}: KEY=VALUE items (repeated keys: the last wins)."""
+    out = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key:
+            raise ArgumentValueError(f"{name} {item!r}: expected KEY=VALUE")
+        out[key] = value
+    return out
 
 
 def parse_value(text: str):

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wavelet_jax.cli import parse_hw, parse_value
+from wavelet_jax.cli import parse_hw, parse_pairs, parse_value
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
 
 __all__ = ["abstract_variables", "count_params", "param_breakdown", "data_flow_shapes", "summarize", "main"]
@@ -136,11 +136,10 @@ def main(argv: list[str] | None = None) -> int:
             d["image_size"] = parse_hw(args.image, "--image")
         except ValueError as e:
             parser.error(str(e))
-    for item in args.set:
-        if "=" not in item:
-            parser.error(f"--set {item!r}: expected KEY=VALUE")
-        key, value = item.split("=", 1)
-        d[key] = parse_value(value)
+    try:
+        d.update({key: parse_value(value) for key, value in parse_pairs(args.set, "--set").items()})
+    except ValueError as e:
+        parser.error(str(e))
     try:
         cfg = PolicyConfig.from_dict(d)
     except (TypeError, ValueError) as e:

@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from wavelet_jax.cli import ArgumentValueError, hw_list_type, hw_type, parse_hw, parse_hw_list, parse_value
+from wavelet_jax.cli import ArgumentValueError, hw_list_type, hw_type, parse_hw, parse_hw_list, parse_pairs, parse_value
 
 
 def test_parse_hw():
@@ -46,3 +46,11 @@ def test_parse_value():
     assert parse_value("3") == 3 and isinstance(parse_value("3"), int)
     assert parse_value("0.5") == 0.5
     assert parse_value("resnet18") == "resnet18"
+
+
+def test_parse_pairs():
+    assert parse_pairs(["a=1", "b=x=y", "a=2"], "--set") == {"a": "2", "b": "x=y"}
+    assert parse_pairs([], "--set") == {}
+    for bad in ("a", "=1"):
+        with pytest.raises(ValueError, match=f"--set {bad!r}: expected KEY=VALUE"):
+            parse_pairs([bad], "--set")
