@@ -21,8 +21,14 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
+import jax  # noqa: E402
+import ml_collections  # noqa: E402
+
 from bench.common import machine, write_result  # noqa: E402
 from wavelet_jax.cli import parse_pairs  # noqa: E402
+from wavelet_jax.models.common import count_params as count_tree  # noqa: E402
+from wavelet_jax.train.loop import data_dir_of  # noqa: E402
+from wavelet_jax.train.policies import build_policy, zeros_batch  # noqa: E402
 
 
 class GatherError(ValueError):
@@ -38,18 +44,11 @@ def _json(path: Path, what: str) -> dict:
         raise GatherError(f"{path}: not valid JSON ({e})") from None
 
 
-def count_params(config: dict) -> int:
-    """Parameters of the run's policy, from its config alone."""
-    import jax
-    import ml_collections
-
-    from wavelet_jax.models.common import count_params as count
-    from wavelet_jax.train.policies import build_policy, zeros_batch
-
-    cfg = ml_collections.ConfigDict(config)
-    pdef = build_policy(cfg)
-    abstract = jax.eval_shape(pdef.init, jax.random.key(0), zeros_batch(cfg, 1))
-    return int(count(abstract["params"]))
+def count_params(config: ml_collections.ConfigDict) -> int:
+    """Parameters of the run's policy (one seed's), from its config alone; summary.json has the same
+    number, but only for runs whose last command ended normally."""
+    abstract = jax.eval_shape(build_policy(config).init, jax.random.key(0), zeros_batch(config, 1))
+    return int(count_tree(abstract["params"]))
 
 
 def val_l1(metrics_path: Path) -> dict[str, list[float]]:
@@ -74,30 +73,26 @@ def val_l1(metrics_path: Path) -> dict[str, list[float]]:
 
 def gather_run(workdir: Path, eval_dir: Path | None = None) -> dict:
     meta = _json(workdir / "config.json", "not a training workdir?")
-    config = meta["config"]
+    config = ml_collections.ConfigDict(meta["config"])
     steps = sorted(int(p.name) for p in (workdir / "checkpoints").glob("*") if p.name.isdigit())
     summary_path = workdir / "summary.json"
     summary = _json(summary_path, "") if summary_path.exists() else None
     ev = _json((eval_dir or workdir / "eval" / "best") / "eval.json", "run evaluate.py --workdir first")
-    import ml_collections
-
-    from wavelet_jax.train.loop import data_dir_of
-
-    data = config["data"]
+    data = config.data
     return {
         "workdir": str(workdir),
         "policy": config.get("policy", "wavelet"),
         "seeds": meta["seeds"],
         "params": count_params(config),
         "train_steps": steps[-1] if steps else 0,
-        "num_steps": config["num_steps"],
-        "batch_size": config["batch_size"],
+        "num_steps": config.num_steps,
+        "batch_size": config.batch_size,
         "train_wall_s": None if summary is None else round(summary["wall_time_s"], 1),
         "val_l1": val_l1(workdir / "metrics.jsonl"),
         "eval": {k: ev[k] for k in ("step", "checkpoint", "episodes", "eval_seed", "execution", "wall_time_s", "table") if k in ev},
-        "dataset": {"dir": str(data_dir_of(ml_collections.ConfigDict(config))), "episodes": data["episodes"], "record_seed": data["record_seed"],
-                    "image": config["image_size"], "cameras": config["cameras"]},
-        "task": config["task"],
+        "dataset": {"dir": str(data_dir_of(config)), "episodes": data.episodes, "record_seed": data.record_seed,
+                    "image": list(config.image_size), "cameras": list(config.cameras)},
+        "task": config.task,
     }
 
 

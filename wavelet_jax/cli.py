@@ -1,4 +1,5 @@
-"""Parsers for command-line values (HxW sizes, KEY=VALUE pairs, scalars), shared by train/evaluate, the envs tools and the bench scripts.
+"""Parsers for command-line values (HxW sizes, KEY=VALUE pairs, scalars), shared by train/evaluate,
+the envs tools and the bench scripts.
 
 Each raises :class:`ArgumentValueError`, whose message names the value: given to argparse as a
 ``type=``, the message is printed as it is; anywhere else it is a ``ValueError``.
@@ -7,6 +8,7 @@ Each raises :class:`ArgumentValueError`, whose message names the value: given to
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 
 class ArgumentValueError(ValueError, argparse.ArgumentTypeError):
@@ -58,8 +60,6 @@ def parse_value(text: str):
     if low in ("true", "false"):
         return low == "true"
     for cast in (int, float):
-        try:
+        with contextlib.suppress(ValueError):  # not this type: try the next
             return cast(text)
-        except ValueError:
-            pass
     return text
