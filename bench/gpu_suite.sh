@@ -5,7 +5,7 @@
 #
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
-# Steps: latency sim simloops train record backbones loader eval parity soak (train and eval get 400 s each:
+# Steps: latency sim simloops train depthwise record backbones loader eval parity soak (train and eval get 400 s each:
 # on one H100 their 480x640 compiles outlasted 130 s and 170 s). Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
@@ -63,6 +63,12 @@ for s in "${steps[@]}"; do
     train) run_step train $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/train_throughput.py --image 480x640 \
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
              --out "$RES/train_throughput_${GPU}.json" ;;
+    # depthwise: the train step's one-seed bfloat16 row with the EfficientNet depthwise convolutions as
+    # shift-and-add (the CPU default) instead of the grouped convolution (the GPU default); compare it
+    # with the train step of the same call.
+    depthwise) run_step depthwise 200 python bench/train_throughput.py --image 480x640 --batch 32 \
+                 --dtypes bfloat16 --seeds 1 --variant model.depthwise=shift \
+                 --out "$RES/train_throughput_${GPU}_depthwise_shift.json" ;;
     record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
               --batch 50 --out "$RES/record_speed_${GPU}_480x640.json" ;;
     backbones) run_step backbones 60 python bench/backbones.py --batch 32 --iters 10 \

@@ -1,7 +1,7 @@
 """Training-step throughput: samples/s of the jitted train step, and the cost of vmapped seeds.
 
   python bench/train_throughput.py [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
-      [--seeds 1,4,10] [--repeats 20] [--out bench/results/train_throughput.json]
+      [--seeds 1,4,10] [--repeats 20] [--variant cpu] [--out bench/results/train_throughput.json]
 
 The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
 model and the optimizer, not the input pipeline. Reports, per compute dtype, samples/s at one seed
@@ -31,6 +31,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed-dtype", default="bfloat16", help="compute dtype of the seed timing")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
+    p.add_argument("--variant", default="",
+                   help="config variants / key=value pairs as after configs/insertion.py: (e.g. 'cpu' or "
+                        "'cpu,model.depthwise=conv'); --image and --batch still apply")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
 
@@ -43,7 +46,7 @@ def main(argv=None) -> int:
     cams = ("top", "angle", "left_wrist", "right_wrist")[: args.cameras]
 
     def setup(dtype: str, num_seeds: int):
-        config = common.get_config("insertion", "smoke" if args.tiny else None)
+        config = common.get_config("insertion", ",".join(v for v in ("smoke" if args.tiny else "", args.variant) if v))
         config.image_size = (h, w)
         config.cameras = cams
         config.model.dtype = dtype
@@ -69,7 +72,7 @@ def main(argv=None) -> int:
         return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1)
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
-              "tiny_model": args.tiny, "dtypes": {}, "seeds": {}}
+              "tiny_model": args.tiny, "variant": args.variant, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):

@@ -59,6 +59,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.dtype = "float32"  # bfloat16 on GPU; parameters stay float32
     c.remat = False  # rematerialise transformer layers
     c.scan_layers = True  # layer parameters stacked under `layers` (an unrolled nn.scan); False: layers_i
+    c.depthwise = "auto"  # EfficientNet depthwise convs: shift-and-add on a CPU, XLA's grouped conv elsewhere
     return c
 
 
@@ -229,8 +230,8 @@ def _apply_smoke(c: ml_collections.ConfigDict) -> None:
 
 def _apply_cpu(c: ml_collections.ConfigDict) -> None:
     """Sized for a 2-core CPU while still learning: 96x128, narrow CNNs. On the 2-core CPU a step
-    takes about 1.5 s (Wavelet Policy) / 0.65 s (ACT); 3000 steps learn Transfer Cube to 70% / 72%
-    Transfer (docs/results.md)."""
+    takes about 0.6 s (Wavelet Policy; 1.5 s with ``model.depthwise=conv``) / 0.65 s (ACT); 3000
+    steps learn Transfer Cube to 70% / 72% Transfer (docs/results.md)."""
     c.image_size = (96, 128)
     c.model.backbone_width = 16
     if c.policy == "act":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import re
 import sys
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +22,8 @@ from wavelet_jax.models import weights
 from wavelet_jax.models.common import (
     IMAGENET_MEAN,
     IMAGENET_STD,
+    DepthwiseConv,
+    conv_init,
     count_params,
     group_count,
     normalize_imagenet,
@@ -193,6 +196,38 @@ def test_tiny_presets_run(model, out_shape):
         train_out = apply(variables, x, train=True, rngs={"dropout": jax.random.key(5)})
         assert train_out.shape == out_shape and not np.allclose(train_out, out)
         np.testing.assert_array_equal(apply(variables, x), out)  # eval stays deterministic
+
+
+@pytest.mark.parametrize("kernel, stride, size", [(3, 1, (9, 12)), (3, 2, (9, 12)), (5, 2, (10, 7)), (5, 1, (6, 8))])
+def test_depthwise_shift_equals_grouped_conv(kernel, stride, size):
+    """The shift-and-add depthwise convolution computes what nn.Conv(feature_group_count=C) does
+    (values and both gradients), with the very same parameter (name, shape, initial values)."""
+    channels, pad = 6, (kernel - 1) // 2
+    x = jax.random.normal(jax.random.key(20), (2, *size, channels))
+    reference = nn.Conv(channels, (kernel, kernel), (stride, stride), ((pad, pad), (pad, pad)),
+                        feature_group_count=channels, use_bias=False, kernel_init=conv_init)
+    ref_vars = reference.init(jax.random.key(21), x)
+    out = {}
+    for impl in ("conv", "shift"):
+        module = DepthwiseConv(kernel, stride, pad, impl=impl)
+        variables = module.init(jax.random.key(21), x)
+        assert _tree_equal(variables, ref_vars)  # same tree and initial values as the grouped nn.Conv
+        loss = lambda v, x: jnp.sum(jnp.sin(module.apply(v, x)))  # noqa: E731
+        out[impl] = (module.apply(variables, x), *jax.grad(loss, argnums=(0, 1))(variables, x))
+    np.testing.assert_allclose(out["conv"][0], reference.apply(ref_vars, x), rtol=1e-6, atol=1e-6)
+    assert out["shift"][0].shape == out["conv"][0].shape == (2, -(-size[0] // stride), -(-size[1] // stride), channels)
+    for a, b in zip(jax.tree.leaves(out["shift"]), jax.tree.leaves(out["conv"])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_efficientnet_depthwise_impls_agree_and_bad_name_is_clear():
+    x = normalize_imagenet(jax.random.randint(jax.random.key(22), (2, 40, 48, 3), 0, 256).astype(jnp.uint8))
+    variables = _random_variables(_abstract(EfficientNetB0(**TINY_EFFNET)), seed=23)
+    outs = [EfficientNetB0(depthwise=impl, **TINY_EFFNET).apply(variables, x) for impl in ("conv", "shift", "auto")]
+    np.testing.assert_allclose(outs[1], outs[0], rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(outs[2], outs[1] if jax.default_backend() == "cpu" else outs[0])
+    with pytest.raises(ValueError, match=r"depthwise='fft'.*'auto', 'conv', 'shift'"):
+        EfficientNetB0(depthwise="fft", **TINY_EFFNET).apply(variables, x)
 
 
 def test_bfloat16_compute_is_close_to_float32():

@@ -30,6 +30,7 @@ import optax
 from flax import traverse_util
 
 NORM_KINDS = ("group", "frozen_bn")
+DEPTHWISE_IMPLS = ("auto", "conv", "shift")
 
 # ImageNet channel statistics used by every torchvision classification model.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -106,7 +107,6 @@ def make_conv(
     padding: int,
     dtype: Any,
     name: str,
-    groups: int = 1,
     use_bias: bool = False,
 ) -> nn.Module:
     """A square convolution with PyTorch's symmetric explicit zero padding (never "SAME").
@@ -119,13 +119,65 @@ def make_conv(
         kernel_size=(kernel, kernel),
         strides=(stride, stride),
         padding=((padding, padding), (padding, padding)),
-        feature_group_count=groups,
         use_bias=use_bias,
         dtype=dtype,
         param_dtype=jnp.float32,
         kernel_init=conv_init,
         name=name,
     )
+
+
+def resolve_depthwise(impl: str, where: str = "depthwise convolution") -> str:
+    """``"auto"`` -> ``"shift"`` on the CPU backend, ``"conv"`` elsewhere; checks the name."""
+    if impl not in DEPTHWISE_IMPLS:
+        raise ValueError(f"{where}: depthwise={impl!r} is not supported; expected one of {DEPTHWISE_IMPLS}")
+    if impl == "auto":
+        return "shift" if jax.default_backend() == "cpu" else "conv"
+    return impl
+
+
+class DepthwiseConv(nn.Module):
+    """A ``kernel x kernel`` per-channel convolution with PyTorch's symmetric zero padding, no bias.
+
+    Its one parameter ``kernel [k, k, 1, C]`` is exactly that of ``nn.Conv(C, feature_group_count=C)``
+    (same name, shape and initialiser), so checkpoints and imported weights do not depend on ``impl``:
+
+    * ``"conv"``: XLA's grouped convolution (cuDNN's depthwise kernels on a GPU).
+    * ``"shift"``: the sum over the ``k * k`` taps of a strided slice of the padded input times that
+      tap's per-channel weight. The same arithmetic; on XLA's CPU backend, whose grouped convolution
+      (and above all its gradients) is slow, a training step of the cpu-sized Wavelet Policy is several
+      times faster this way (``docs/benchmarks.md``).
+    * ``"auto"`` (default): ``"shift"`` on the CPU backend, ``"conv"`` otherwise.
+    """
+
+    kernel: int
+    stride: int
+    padding: int
+    dtype: Any = jnp.float32
+    impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        impl = resolve_depthwise(self.impl, f"DepthwiseConv {self.name!r}")
+        channels = x.shape[-1]
+        w = self.param("kernel", conv_init, (self.kernel, self.kernel, 1, channels), jnp.float32)
+        x, w = x.astype(self.dtype), w.astype(self.dtype)
+        k, s, p = self.kernel, self.stride, self.padding
+        if impl == "conv":
+            return jax.lax.conv_general_dilated(
+                x, w, (s, s), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                feature_group_count=channels,
+            )
+        b, h, wd, _ = x.shape
+        xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+        ho, wo = (h + 2 * p - k) // s + 1, (wd + 2 * p - k) // s + 1
+        out = None
+        for i in range(k):
+            for j in range(k):
+                tap = jax.lax.slice(xp, (0, i, j, 0), (b, i + (ho - 1) * s + 1, j + (wo - 1) * s + 1, channels),
+                                    (1, s, s, 1)) * w[i, j, 0]
+                out = tap if out is None else out + tap
+        return out
 
 
 def check_image_input(x: jax.Array, where: str) -> None:

@@ -30,7 +30,7 @@ import numpy as np
 
 from wavelet_jax import wavelets
 from wavelet_jax.models.efficientnet import EfficientNetB0
-from wavelet_jax.models.common import ModelConfigMixin
+from wavelet_jax.models.common import DEPTHWISE_IMPLS, ModelConfigMixin
 from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
 from wavelet_jax.models.tokens import AuxiliaryMap, VisualTokenizer, WorldPriorMemory
 from wavelet_jax.models.transformer import (
@@ -94,6 +94,7 @@ class PolicyConfig(ModelConfigMixin):
     dtype: str = "float32"  # compute dtype; parameters are always float32
     remat: bool = False  # rematerialise transformer layers (saves activation memory)
     scan_layers: bool = True  # stacked layer parameters under `layers` (unrolled scan); False: layers_i
+    depthwise: str = "auto"  # EfficientNet depthwise convs: auto | conv | shift (same parameters; common.DepthwiseConv)
 
     def __post_init__(self):
         # Lists (from JSON / ConfigDict) become tuples so the config stays hashable.
@@ -110,6 +111,8 @@ class PolicyConfig(ModelConfigMixin):
                 f"PolicyConfig.horizon H = {self.horizon} is not divisible by 2**S = {2**self.levels} "
                 f"(levels S = {self.levels})"
             )
+        if self.depthwise not in DEPTHWISE_IMPLS:
+            raise ValueError(f"PolicyConfig.depthwise {self.depthwise!r} is not one of {DEPTHWISE_IMPLS}")
         if self.wavelet not in wavelets.WAVELET_BASES:
             raise ValueError(f"PolicyConfig.wavelet {self.wavelet!r} is not one of {wavelets.WAVELET_BASES}")
         self._check_common()
@@ -149,7 +152,8 @@ class WaveletPolicy(nn.Module):
         if cfg.use_wpm:
             self.world_memory = WorldPriorMemory(
                 background_encoder=EfficientNetB0(
-                    width_mult=cfg.bg_width_mult, depth_mult=cfg.bg_depth_mult, norm=cfg.norm, dtype=dt
+                    width_mult=cfg.bg_width_mult, depth_mult=cfg.bg_depth_mult, norm=cfg.norm, dtype=dt,
+                    depthwise=cfg.depthwise,
                 ),
                 num_tokens=cfg.memory_tokens,
                 d_model=cfg.d_model,
