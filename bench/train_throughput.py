@@ -1,7 +1,8 @@
 """Training-step throughput: samples/s of the jitted train step, and the cost of vmapped seeds.
 
   python bench/train_throughput.py [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
-      [--seeds 1,4,10] [--repeats 20] [--variant cpu] [--out bench/results/train_throughput.json]
+      [--seeds 1,4,10] [--seed-axis vmap|map] [--repeats 20] [--variant cpu]
+      [--out bench/results/train_throughput.json]
 
 The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
 model and the optimizer, not the input pipeline. Reports, per compute dtype, samples/s at one seed
@@ -29,6 +30,9 @@ def main(argv=None) -> int:
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--seeds", default="1,4,10", help="seed counts S for the vmapped-seed timing")
     p.add_argument("--seed-dtype", default="bfloat16", help="compute dtype of the seed timing")
+    p.add_argument("--seed-axis", default="vmap", choices=("vmap", "map"),
+                   help="how the seeds run (config.seed_axis): vmap batches them into one program (its "
+                        "convolutions become grouped ones), map runs the one-seed program per seed")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
     p.add_argument("--variant", default="",
@@ -41,6 +45,7 @@ def main(argv=None) -> int:
     from tqdm.auto import tqdm
 
     from configs import common
+    from wavelet_jax.train.sharding import make_layout, over_seeds
 
     h, w = args.image
     cams = ("top", "angle", "left_wrist", "right_wrist")[: args.cameras]
@@ -52,7 +57,8 @@ def main(argv=None) -> int:
         config.model.dtype = dtype
         config.batch_size = args.batch
         one_step, state, batch = seed_stacked_train_setup(config, num_seeds, args.batch)
-        step = jax.jit(jax.vmap(one_step), donate_argnums=0)
+        layout = make_layout(num_seeds, args.batch, "data")  # one device: no sharding
+        step = jax.jit(over_seeds(one_step, layout, args.seed_axis), donate_argnums=0)
         return jax.device_put(state), jax.device_put(batch), step
 
     def measure(dtype: str, num_seeds: int) -> dict:
@@ -72,7 +78,7 @@ def main(argv=None) -> int:
         return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1)
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
-              "tiny_model": args.tiny, "variant": args.variant, "dtypes": {}, "seeds": {}}
+              "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):
@@ -83,7 +89,7 @@ def main(argv=None) -> int:
         else:
             result["seeds"][str(s)] = done[(dtype, s)]
         write_result(args.out, result)  # after every job, so a run stopped at a time limit keeps the rest
-    one = result["seeds"].get("1")
+    one = result["seeds"].get("1") or result["dtypes"].get(args.seed_dtype)  # one seed in the seed dtype
     if one:
         for s, r in result["seeds"].items():
             r["cost_vs_one_seed"] = r["median_s"] / one["median_s"]
