@@ -145,8 +145,8 @@ class DepthwiseConv(nn.Module):
     * ``"conv"``: XLA's grouped convolution (cuDNN's depthwise kernels on a GPU).
     * ``"shift"``: the sum over the ``k * k`` taps of a strided slice of the padded input times that
       tap's per-channel weight. The same arithmetic; on XLA's CPU backend, whose grouped convolution
-      (and above all its gradients) is slow, the EfficientNet's forward and backward pass is about 4x
-      faster this way, the cpu-sized Wavelet Policy's training step 2.5x (``docs/benchmarks.md``).
+      (and above all its gradients) is slow, the cpu-sized Wavelet Policy's training step is 2.5x
+      faster this way (``docs/benchmarks.md``, Training step).
     * ``"auto"`` (default): ``"shift"`` on the CPU backend, ``"conv"`` otherwise.
     """
 
