@@ -64,7 +64,7 @@ for s in "${steps[@]}"; do
              --batch 32 --seeds $([ "$QUICK" = 1 ] && echo 1,10 || echo 1,4,10) --repeats 10 \
              --out "$RES/train_throughput_${GPU}.json" ;;
     # depthwise: the train step's one-seed bfloat16 row with the EfficientNet depthwise convolutions as
-    # shift-and-add (the CPU default) instead of the grouped convolution (the GPU default); compare it
+    # shift-and-add (what the cpu variant uses) instead of the grouped convolution (the default); compare it
     # with the train step of the same call.
     depthwise) run_step depthwise 200 python bench/train_throughput.py --image 480x640 --batch 32 \
                  --dtypes bfloat16 --seeds 1 --variant model.depthwise=shift \

@@ -59,7 +59,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.dtype = "float32"  # bfloat16 on GPU; parameters stay float32
     c.remat = False  # rematerialise transformer layers
     c.scan_layers = True  # layer parameters stacked under `layers` (an unrolled nn.scan); False: layers_i
-    c.depthwise = "auto"  # EfficientNet depthwise convs: shift-and-add on a CPU, XLA's grouped conv elsewhere
+    c.depthwise = "conv"  # EfficientNet depthwise convs: conv (XLA's grouped conv) | shift (shift-and-add; the cpu variant)
     return c
 
 
@@ -230,8 +230,9 @@ def _apply_smoke(c: ml_collections.ConfigDict) -> None:
 
 def _apply_cpu(c: ml_collections.ConfigDict) -> None:
     """Sized for a 2-core CPU while still learning: 96x128, narrow CNNs. On the 2-core CPU a step
-    takes about 0.6 s (Wavelet Policy; 1.5 s with ``model.depthwise=conv``) / 0.65 s (ACT); 3000
-    steps learn Transfer Cube to 70% / 72% Transfer (docs/results.md)."""
+    takes about 0.6 s (Wavelet Policy, whose EfficientNet runs its depthwise convolutions as
+    shift-and-add here: 1.5 s with ``model.depthwise=conv``) / 0.65 s (ACT); 3000 steps learn
+    Transfer Cube to 70% / 72% Transfer (docs/results.md)."""
     c.image_size = (96, 128)
     c.model.backbone_width = 16
     if c.policy == "act":
@@ -240,6 +241,7 @@ def _apply_cpu(c: ml_collections.ConfigDict) -> None:
         c.model.ff_dim = 1024
         c.optim.lr = 1e-4
     else:
+        c.model.depthwise = "shift"  # 2.5x faster steps on XLA's CPU backend (docs/benchmarks.md)
         c.model.bg_width_mult = 0.5
         c.model.bg_depth_mult = 0.5
         c.model.ff_dim = 512

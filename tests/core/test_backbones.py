@@ -223,10 +223,10 @@ def test_depthwise_shift_equals_grouped_conv(kernel, stride, size):
 def test_efficientnet_depthwise_impls_agree_and_bad_name_is_clear():
     x = normalize_imagenet(jax.random.randint(jax.random.key(22), (2, 40, 48, 3), 0, 256).astype(jnp.uint8))
     variables = _random_variables(_abstract(EfficientNetB0(**TINY_EFFNET)), seed=23)
-    outs = [EfficientNetB0(depthwise=impl, **TINY_EFFNET).apply(variables, x) for impl in ("conv", "shift", "auto")]
-    np.testing.assert_allclose(outs[1], outs[0], rtol=1e-4, atol=1e-5)
-    np.testing.assert_array_equal(outs[2], outs[1] if jax.default_backend() == "cpu" else outs[0])
-    with pytest.raises(ValueError, match=r"depthwise='fft'.*'auto', 'conv', 'shift'"):
+    conv, shift = (EfficientNetB0(depthwise=impl, **TINY_EFFNET).apply(variables, x) for impl in ("conv", "shift"))
+    np.testing.assert_allclose(shift, conv, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(EfficientNetB0(**TINY_EFFNET).apply(variables, x), conv)  # conv is the default
+    with pytest.raises(ValueError, match=r"depthwise='fft'.*'conv', 'shift'"):
         EfficientNetB0(depthwise="fft", **TINY_EFFNET).apply(variables, x)
 
 

@@ -132,14 +132,11 @@ class _MemoryEveryStep(harness.PolicyController):
 
 
 @pytest.mark.parametrize("mode", ["ensemble", "chunk"])
-def test_background_encoder_runs_once_per_episode(smoke_workdir, tmp_path, mode):
+def test_background_encoder_runs_once_per_episode(smoke_workdir, mode):
     import envs
     from wavelet_jax.train.checkpoint import load_policy
 
-    # Grouped convolutions mark the encoder, so its depthwise layers run as XLA's grouped conv here
-    # (on a CPU they default to shift-and-add); the parameters are the same either way.
-    workdir = _copy_workdir(smoke_workdir, tmp_path / "conv", lambda c: c["model"].update(depthwise="conv"))
-    pol = load_policy(workdir, "latest")
+    pol = load_policy(smoke_workdir, "latest")
     cfg = pol.config
     env = envs.make(cfg.task, image_size=tuple(cfg.image_size), cameras=tuple(cfg.cameras))
     T, n_exec = 7, 2

@@ -30,7 +30,7 @@ import optax
 from flax import traverse_util
 
 NORM_KINDS = ("group", "frozen_bn")
-DEPTHWISE_IMPLS = ("auto", "conv", "shift")
+DEPTHWISE_IMPLS = ("conv", "shift")
 
 # ImageNet channel statistics used by every torchvision classification model.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -127,15 +127,6 @@ def make_conv(
     )
 
 
-def resolve_depthwise(impl: str, where: str = "depthwise convolution") -> str:
-    """``"auto"`` -> ``"shift"`` on the CPU backend, ``"conv"`` elsewhere; checks the name."""
-    if impl not in DEPTHWISE_IMPLS:
-        raise ValueError(f"{where}: depthwise={impl!r} is not supported; expected one of {DEPTHWISE_IMPLS}")
-    if impl == "auto":
-        return "shift" if jax.default_backend() == "cpu" else "conv"
-    return impl
-
-
 class DepthwiseConv(nn.Module):
     """A ``kernel x kernel`` per-channel convolution with PyTorch's symmetric zero padding, no bias.
 
@@ -146,19 +137,24 @@ class DepthwiseConv(nn.Module):
     * ``"shift"``: the sum over the ``k * k`` taps of a strided slice of the padded input times that
       tap's per-channel weight. The same arithmetic; on XLA's CPU backend, whose grouped convolution
       (and above all its gradients) is slow, the cpu-sized Wavelet Policy's training step is 2.5x
-      faster this way (``docs/benchmarks.md``, Training step).
-    * ``"auto"`` (default): ``"shift"`` on the CPU backend, ``"conv"`` otherwise.
+      faster this way (``docs/benchmarks.md``, Training step), but the program has k * k times more
+      operations to compile, and XLA may fuse them differently inside a loop (``seed_axis=map``)
+      than outside, so results then agree to float32 rounding rather than bit for bit. The ``cpu``
+      config variant uses it; everything else defaults to ``"conv"``.
     """
 
     kernel: int
     stride: int
     padding: int
     dtype: Any = jnp.float32
-    impl: str = "auto"
+    impl: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        impl = resolve_depthwise(self.impl, f"DepthwiseConv {self.name!r}")
+        impl = self.impl
+        if impl not in DEPTHWISE_IMPLS:
+            raise ValueError(f"DepthwiseConv {self.name!r}: depthwise={impl!r} is not supported; "
+                             f"expected one of {DEPTHWISE_IMPLS}")
         channels = x.shape[-1]
         w = self.param("kernel", conv_init, (self.kernel, self.kernel, 1, channels), jnp.float32)
         x, w = x.astype(self.dtype), w.astype(self.dtype)

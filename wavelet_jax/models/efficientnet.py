@@ -121,7 +121,7 @@ class MBConv(nn.Module):
     stochastic_depth_prob: float = 0.0
     norm: str = "group"
     dtype: Any = jnp.float32
-    depthwise: str = "auto"  # DepthwiseConv's impl
+    depthwise: str = "conv"  # DepthwiseConv's impl
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -158,7 +158,7 @@ class EfficientNetB0(nn.Module):
       stochastic_depth_prob: torchvision's maximum drop probability (0.2 for its B0 training); 0 = off.
       dropout_rate: dropout on the pooled features; 0 = off.
       pool: return pooled ``[B, F]`` (True) or the feature map.
-      depthwise: how the depthwise convolutions run (``"auto"``, ``"conv"``, ``"shift"``; see
+      depthwise: how the depthwise convolutions run (``"conv"`` or ``"shift"``; see
         ``wavelet_jax.models.common.DepthwiseConv``); the parameters are the same either way.
     """
 
@@ -169,7 +169,7 @@ class EfficientNetB0(nn.Module):
     stochastic_depth_prob: float = 0.0
     dropout_rate: float = 0.0
     pool: bool = True
-    depthwise: str = "auto"
+    depthwise: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:

@@ -94,7 +94,7 @@ class PolicyConfig(ModelConfigMixin):
     dtype: str = "float32"  # compute dtype; parameters are always float32
     remat: bool = False  # rematerialise transformer layers (saves activation memory)
     scan_layers: bool = True  # stacked layer parameters under `layers` (unrolled scan); False: layers_i
-    depthwise: str = "auto"  # EfficientNet depthwise convs: auto | conv | shift (same parameters; common.DepthwiseConv)
+    depthwise: str = "conv"  # EfficientNet depthwise convs: conv | shift (same parameters; common.DepthwiseConv)
 
     def __post_init__(self):
         # Lists (from JSON / ConfigDict) become tuples so the config stays hashable.
