@@ -72,6 +72,12 @@ def check_norm(norm: str, where: str) -> None:
         raise ValueError(f"{where}: norm={norm!r} is not supported; expected one of {NORM_KINDS}")
 
 
+def check_depthwise(impl: str, where: str) -> None:
+    """Raises a ValueError naming ``where`` if ``impl`` is not one of ``DEPTHWISE_IMPLS``."""
+    if impl not in DEPTHWISE_IMPLS:
+        raise ValueError(f"{where}: depthwise={impl!r} is not supported; expected one of {DEPTHWISE_IMPLS}")
+
+
 def group_count(channels: int, max_groups: int = 32) -> int:
     """Largest divisor of ``channels`` that is <= ``max_groups`` (GroupNorm's group count)."""
     if channels < 1:
@@ -151,15 +157,12 @@ class DepthwiseConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        impl = self.impl
-        if impl not in DEPTHWISE_IMPLS:
-            raise ValueError(f"DepthwiseConv {self.name!r}: depthwise={impl!r} is not supported; "
-                             f"expected one of {DEPTHWISE_IMPLS}")
+        check_depthwise(self.impl, f"DepthwiseConv {self.name!r}")
         channels = x.shape[-1]
         w = self.param("kernel", conv_init, (self.kernel, self.kernel, 1, channels), jnp.float32)
         x, w = x.astype(self.dtype), w.astype(self.dtype)
         k, s, p = self.kernel, self.stride, self.padding
-        if impl == "conv":
+        if self.impl == "conv":
             return jax.lax.conv_general_dilated(
                 x, w, (s, s), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
                 feature_group_count=channels,

@@ -30,7 +30,7 @@ import numpy as np
 
 from wavelet_jax import wavelets
 from wavelet_jax.models.efficientnet import EfficientNetB0
-from wavelet_jax.models.common import DEPTHWISE_IMPLS, ModelConfigMixin
+from wavelet_jax.models.common import ModelConfigMixin, check_depthwise
 from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
 from wavelet_jax.models.tokens import AuxiliaryMap, VisualTokenizer, WorldPriorMemory
 from wavelet_jax.models.transformer import (
@@ -111,8 +111,7 @@ class PolicyConfig(ModelConfigMixin):
                 f"PolicyConfig.horizon H = {self.horizon} is not divisible by 2**S = {2**self.levels} "
                 f"(levels S = {self.levels})"
             )
-        if self.depthwise not in DEPTHWISE_IMPLS:
-            raise ValueError(f"PolicyConfig.depthwise {self.depthwise!r} is not one of {DEPTHWISE_IMPLS}")
+        check_depthwise(self.depthwise, "PolicyConfig")
         if self.wavelet not in wavelets.WAVELET_BASES:
             raise ValueError(f"PolicyConfig.wavelet {self.wavelet!r} is not one of {wavelets.WAVELET_BASES}")
         self._check_common()
