@@ -160,7 +160,10 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    configs = {(t, m): run_config(t, m, args) for t in args.tasks for m in args.methods}
+    try:
+        configs = {(t, m): run_config(t, m, args) for t in args.tasks for m in args.methods}
+    except (KeyError, ValueError) as e:
+        p.error(f"--set: {e.args[0] if e.args else e}")
     for c in configs.values():
         check_config(c)  # every config error before any work
     previous = {}
