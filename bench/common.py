@@ -70,11 +70,14 @@ def write_result(path: str | os.PathLike, result: dict) -> None:
     print(f"wrote {path}")
 
 
-def seed_stacked_train_setup(config, num_seeds: int, batch: int):
+def seed_stacked_train_setup(config, num_seeds: int, batch: int, backgrounds: int = 0):
     """What a train-step benchmark needs for ``num_seeds`` seeds of ``config`` at batch ``batch``:
     ``(step, state, host_batch)``. ``step`` is the one-seed train step (unit normalisation stats);
     ``state`` holds the seeds' initial train states stacked on a leading axis, and ``host_batch`` one
-    random batch repeated per seed, both as numpy arrays for the caller to place on its devices."""
+    random batch repeated per seed, both as numpy arrays for the caller to place on its devices.
+    ``backgrounds``: 0 = one background image per sample; U in 1..batch-1 = U distinct images and a
+    per-sample "background_index", as the device loader batches a dataset with U distinct backgrounds
+    (a simulated task has one)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -100,6 +103,9 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int):
         "actions": rng.normal(size=z["actions"].shape).astype(np.float32),
         "is_pad": np.zeros(z["is_pad"].shape, bool),
     }
+    if 0 < backgrounds < batch:
+        one["background"] = one["background"][:backgrounds]
+        one["background_index"] = (np.arange(batch) % backgrounds).astype(np.int32)
     host_batch = {k: np.broadcast_to(v, (num_seeds,) + v.shape).copy() for k, v in one.items()}
     return make_train_step(pdef, tx, stats), state, host_batch
 

@@ -1,7 +1,7 @@
 """Training-step throughput: samples/s of the jitted train step, and the cost of vmapped seeds.
 
   python bench/train_throughput.py [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
-      [--seeds 1,4,10] [--seed-axis vmap|map] [--repeats 20] [--variant cpu]
+      [--seeds 1,4,10] [--seed-axis vmap|map] [--backgrounds 0|U] [--repeats 20] [--variant cpu]
       [--out bench/results/train_throughput.json]
 
 The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
@@ -33,6 +33,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed-axis", default="vmap", choices=("vmap", "map"),
                    help="how the seeds run (config.seed_axis): vmap batches them into one program (its "
                         "convolutions become grouped ones), map runs the one-seed program per seed")
+    p.add_argument("--backgrounds", type=int, default=0,
+                   help="distinct background images per batch: 0 = one per sample; 1 = a simulated task's "
+                        "dataset, as the device loader batches it (the background encoder runs once)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
     p.add_argument("--variant", default="",
@@ -40,6 +43,8 @@ def main(argv=None) -> int:
                         "'cpu,model.depthwise=conv'); --image and --batch still apply")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
+    if not 0 <= args.backgrounds < args.batch:
+        p.error(f"--backgrounds must be 0 (one per sample) or 1..{args.batch - 1}, got {args.backgrounds}")
 
     import jax
     from tqdm.auto import tqdm
@@ -56,7 +61,7 @@ def main(argv=None) -> int:
         config.cameras = cams
         config.model.dtype = dtype
         config.batch_size = args.batch
-        one_step, state, batch = seed_stacked_train_setup(config, num_seeds, args.batch)
+        one_step, state, batch = seed_stacked_train_setup(config, num_seeds, args.batch, args.backgrounds)
         layout = make_layout(num_seeds, args.batch, "data")  # one device: no sharding
         step = jax.jit(over_seeds(one_step, layout, args.seed_axis), donate_argnums=0)
         return jax.device_put(state), jax.device_put(batch), step
@@ -78,7 +83,8 @@ def main(argv=None) -> int:
         return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1)
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
-              "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis, "dtypes": {}, "seeds": {}}
+              "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,
+              "backgrounds": args.backgrounds, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):

@@ -365,3 +365,25 @@ def test_summary_counts_match_real_init(tiny_cfg, tiny_variables, tmp_path, caps
     with pytest.raises(SystemExit):
         summary.main(["--image", "64"])
     assert "--image '64': expected HxW" in capsys.readouterr().err
+
+
+def test_distinct_backgrounds_give_the_same_loss_and_gradient(tiny_cfg, tiny_variables, helpers):
+    # A batch whose samples share one background (a simulated task: one object-free scene) may pass
+    # it once with background_index: same loss, same gradient as the image repeated per sample.
+    model = WaveletPolicy(dataclasses.replace(tiny_cfg, dropout=0.0))
+    b = helpers.make_inputs(tiny_cfg, batch=3, seed=4)
+    params = tiny_variables["params"]
+    shared = jnp.asarray(b["background"][:2])  # two distinct images
+    index = jnp.asarray([1, 0, 1], jnp.int32)
+
+    def loss(p, backgrounds, background_index=None):
+        pred = model.apply({"params": p}, b["images"], b["qpos"], backgrounds, background_index=background_index)
+        return losses.masked_l1(pred, b["actions"], b["is_pad"])
+
+    want_l, want_g = helpers.fast_jit(jax.value_and_grad(loss))(params, shared[index])
+    got_l, got_g = helpers.fast_jit(jax.value_and_grad(loss))(params, shared, index)
+    np.testing.assert_allclose(float(got_l), float(want_l), rtol=1e-6)
+    bg_grads = jax.tree.leaves(got_g["world_memory"])
+    assert any(float(jnp.abs(g).max()) > 0 for g in bg_grads)  # the background encoder is trained
+    jax.tree.map(lambda g, w: np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-6),
+                 got_g, want_g)

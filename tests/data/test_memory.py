@@ -41,12 +41,32 @@ def test_gather_equals_grain_source(mixed):
     e = np.array([p[0] for p in pairs])
     t = np.array([p[1] for p in pairs])
     got = jax.jit(memory.gather_samples, static_argnums=3)(arrays, e, t, H)
+    # 4 distinct backgrounds < 8 samples: the batch carries the 4 and an index per sample.
+    assert got["background"].shape == (4, 2, 16, 24, 3)
+    got = dict(got, background=np.asarray(got.pop("background"))[np.asarray(got.pop("background_index"))])
     for i, (ei, ti) in enumerate(pairs):
         want = src.sample(ei, ti)
         for k in want:
             assert got[k].dtype == want[k].dtype, k
             np.testing.assert_array_equal(np.asarray(got[k][i]), want[k], err_msg=f"{k} at {(ei, ti)}")
     src.close()
+
+
+def test_distinct_backgrounds():
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, 256, (2, 2, 4, 5, 3), dtype=np.uint8)
+    bg = np.stack([a, b, a, a, b])
+    unique, index = memory.distinct_backgrounds(bg)
+    np.testing.assert_array_equal(index, [0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(unique, np.stack([a, b]))
+    np.testing.assert_array_equal(unique[index], bg)
+    # As many distinct as samples (or more): the batch keeps one background per sample.
+    arrays = {"images": np.zeros((5, 3, 2, 4, 5, 3), np.uint8), "background": bg, "qpos": np.zeros((5, 3, 14)),
+              "actions": np.zeros((5, 3, 14)), "lengths": np.full(5, 3, np.int32),
+              "background_unique": unique, "background_index": index}
+    one = memory.gather_samples(arrays, np.array([1, 3]), np.array([0, 2]), 2)
+    assert "background_index" not in one
+    np.testing.assert_array_equal(np.asarray(one["background"]), bg[[1, 3]])
 
 
 def test_sample_batch_draws_valid_steps_uniformly(mixed):

@@ -42,7 +42,8 @@ def load_arrays(
     Returns (E episodes, Tm = longest length, C cameras):
       images uint8 [E, Tm, C, H, W, 3] (zeros past each length), background uint8 [E, C, H, W, 3]
       (stored background or first frame), qpos f32 [E, Tm, Dq], actions f32 [E, Tm, Da],
-      lengths int32 [E].
+      lengths int32 [E], and the distinct backgrounds: background_unique uint8 [U, C, H, W, 3] with
+      background_index int32 [E] (``background[e] == background_unique[background_index[e]]``).
     Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
     """
     infos = pipeline.select_episodes(
@@ -74,14 +75,28 @@ def load_arrays(
                     out["background"][e, c] = f[f"{ep.BACKGROUND}/{cam}"][()]
                 else:  # ACT's files: first frame, as the grain source does
                     out["background"][e, c] = out["images"][e, 0, c]
+    out["background_unique"], out["background_index"] = distinct_backgrounds(out["background"])
     return out
+
+
+def distinct_backgrounds(background: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode backgrounds ``[E, ...]`` -> (distinct ones ``[U, ...]`` in order of first
+    appearance, index ``int32 [E]`` into them). A simulated task renders the same object-free scene
+    for every episode, so U is 1 there."""
+    seen: dict[bytes, int] = {}
+    index = np.array([seen.setdefault(b.tobytes(), len(seen)) for b in background], np.int32)
+    first = np.array([int(np.argmax(index == u)) for u in range(len(seen))], np.int64)
+    return background[first], index
 
 
 def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
     """The batch dict of samples (episode[b], t[b]); episode, t int [B]. jit-safe (horizon static).
 
     Returns images/background uint8 [B, C, H, W, 3], qpos f32 [B, Dq], actions f32 [B, H, Da]
-    (zeros past the episode end) and is_pad bool [B, H].
+    (zeros past the episode end) and is_pad bool [B, H]. When ``arrays`` holds fewer distinct
+    backgrounds than B (``background_unique``, from ``load_arrays``), "background" is those U
+    images instead, with "background_index" int32 [B] naming each sample's: the policy then encodes
+    U images, not B (see ``WaveletPolicy.__call__``).
     """
     episode = jnp.asarray(episode, jnp.int32)
     t = jnp.asarray(t, jnp.int32)
@@ -89,13 +104,17 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
     steps = t[:, None] + jnp.arange(horizon, dtype=jnp.int32)  # [B, H]
     valid = steps < jnp.asarray(arrays["lengths"])[episode][:, None]
     chunk = actions[episode[:, None], jnp.minimum(steps, actions.shape[1] - 1)]  # [B, H, Da]
-    return {
+    out = {
         "images": images[episode, t],
         "background": jnp.asarray(arrays["background"])[episode],
         "qpos": jnp.asarray(arrays["qpos"])[episode, t],
         "actions": jnp.where(valid[..., None], chunk, 0.0).astype(jnp.float32),
         "is_pad": ~valid,
     }
+    if "background_unique" in arrays and arrays["background_unique"].shape[0] < episode.shape[0]:
+        out["background"] = jnp.asarray(arrays["background_unique"])
+        out["background_index"] = jnp.asarray(arrays["background_index"])[episode]
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("batch_size", "horizon"))

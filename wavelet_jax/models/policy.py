@@ -291,10 +291,13 @@ class WaveletPolicy(nn.Module):
         return self.action_head(u0).astype(jnp.float32)
 
     def __call__(self, images: jax.Array, qpos: jax.Array, backgrounds: jax.Array | None = None,
-                 train: bool = False) -> jax.Array:
+                 train: bool = False, background_index: jax.Array | None = None) -> jax.Array:
         """Training / full forward: ``encode_world`` then ``act`` -> actions ``[B, H, D]``.
 
-        ``backgrounds`` may be None only without WPM.
+        ``backgrounds`` may be None only without WPM. With ``background_index`` (int ``[B]``),
+        ``backgrounds`` holds U distinct images ``[U, C, H, W, 3]`` and sample b uses image
+        ``background_index[b]``: each is encoded once, and the gradient is the same as with the
+        images repeated per sample.
         """
         if backgrounds is None:
             if self.cfg.use_wpm:
@@ -302,6 +305,8 @@ class WaveletPolicy(nn.Module):
             memory = None
         else:
             memory = self.encode_world(backgrounds, train=train)
+            if background_index is not None:
+                memory = memory[background_index]
         return self.act(images, qpos, memory, train=train)
 
 

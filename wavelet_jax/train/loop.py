@@ -271,7 +271,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         def step_fn(state, data_keys, arrays):
             bkeys = jax.vmap(lambda k, t: jax.random.fold_in(jax.random.wrap_key_data(k), t))(data_keys, state.step)
             batch = jax.vmap(data_memory.sample_batch, in_axes=(0, None, None, None))(bkeys, arrays, B, H)
-            batch = jax.lax.with_sharding_constraint(batch, layout.batch)
+            batch = jax.lax.with_sharding_constraint(batch, layout.batch_tree(batch))
             return seeds_step(state, batch)
 
         train_step = jax.jit(step_fn, in_shardings=(state_sharding, layout.state, layout.replicated),

@@ -122,7 +122,7 @@ class WaveletPolicyDef(PolicyDef):
         variables = self.variables(params, consts)
         pred = self.module.apply(
             variables, batch["images"], batch["qpos"], batch["background"], train=train,
-            rngs={"dropout": key} if train else None,
+            background_index=batch.get("background_index"), rngs={"dropout": key} if train else None,
         )
         return losses.policy_loss(
             pred, batch["actions"], batch["is_pad"], params, consts.get("bg_init"),

@@ -40,6 +40,15 @@ class Layout:
     def batch(self) -> NamedSharding:
         return NamedSharding(self.mesh, P("data") if self.mode == "seeds" else P(None, "data"))
 
+    def batch_tree(self, batch: dict) -> dict:
+        """Per-leaf shardings of a seed-stacked batch: ``batch``, except distinct backgrounds
+        (present with "background_index"; fewer than the samples, so not split over devices)
+        are replicated within each seed's devices."""
+        out = {k: self.batch for k in batch}
+        if "background_index" in batch and self.mode == "data":
+            out["background"] = self.replicated
+        return out
+
     @property
     def replicated(self) -> NamedSharding:
         return NamedSharding(self.mesh, P())
