@@ -41,7 +41,6 @@ import hashlib
 import os
 import threading
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import grain

@@ -11,12 +11,10 @@ table colour, occlusion range).
 from __future__ import annotations
 
 import glob
-import json
 import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
