@@ -16,10 +16,12 @@ REPO = Path(__file__).resolve().parents[2]
 LENGTHS = (24, 28, 20, 26, 22)
 
 
-def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0) -> Path:
+def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0, shared_background=False) -> Path:
     """Episodes whose actions are a smooth function of time and of a per-episode offset that the
-    image brightness reveals, so a policy can lower its loss quickly."""
+    image brightness reveals, so a policy can lower its loss quickly. ``shared_background``: every
+    episode has the same background image (as in a simulated task)."""
     rng = np.random.default_rng(seed)
+    shared = rng.integers(40, 200, (*size, 3)).astype(np.uint8)
     directory.mkdir(parents=True, exist_ok=True)
     for i, T in enumerate(lengths):
         offset = rng.uniform(-1, 1)
@@ -32,7 +34,7 @@ def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0
         frames[:, : size[0] // 2] = (t[:, :, None, None] * 8 % 255).astype(np.uint8)
         # A textured background: a flat one makes the background encoder's gradient a sum of
         # cancelling terms (the norms remove a constant map), i.e. pure rounding noise.
-        background = rng.integers(40, 200, (*size, 3)).astype(np.uint8)
+        background = shared if shared_background else rng.integers(40, 200, (*size, 3)).astype(np.uint8)
         write_episode(
             directory / f"episode_{i}.hdf5", qpos=qpos, qvel=np.zeros_like(qpos), action=action,
             images={"top": frames}, background={"top": background},

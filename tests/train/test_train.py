@@ -70,10 +70,11 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
     # Each seed's data stream, init and dropout keys depend on its own seed alone. With
     # seed_axis="map" every seed runs the single-seed program: bit-identical. Vmapped seeds batch
     # the convolutions (grouped) and matmuls, whose float32 rounding differs at ~1e-7: every
-    # step's loss agrees to 1e-6 (relative; measured <= 1.2e-7), and Adam turns the rounding into
-    # parameter differences of at most ~2e-5 after 4 steps at lr 3e-4 (measured), below a tenth
-    # of one step's size (lr).
-    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis)
+    # step's loss agrees to 1e-6 (relative; measured <= 1.2e-7). With AdamW's default eps = 1e-8 a
+    # parameter whose gradient is itself rounding noise gets a step of up to lr in a direction the
+    # noise picks (measured: 9e-5 apart after 4 steps at lr 3e-4); eps = 1e-6, as in the
+    # data-parallel test, keeps the comparison about the arithmetic of the seed axis.
+    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-6})
     train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "both")
     both = final_params(tmp_path / "both")
     both_losses = _train_losses(tmp_path / "both")
@@ -205,6 +206,30 @@ def test_data_parallel_on_four_fake_devices_equals_one(data_dir, tmp_path):
     assert r1.returncode == 0, r1.stderr[-3000:]
     assert r4.returncode == 0, r4.stderr[-3000:]
     for a, b in zip(_leaves(final_params(one)), _leaves(final_params(four))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_device_loader_passes_a_shared_background_once(tmp_path, monkeypatch):
+    # The device loader on a dataset with one background for every episode: batches carry it once,
+    # with a per-sample index. Training matches a run whose batches repeat it per sample.
+    from wavelet_jax.data import memory
+
+    data = write_dataset(tmp_path / "data", shared_background=True)
+    arrays = memory.load_arrays(data, ["top"], "train", progress=False)
+    assert arrays["background_unique"].shape[0] == 1
+    batch = memory.gather_samples(arrays, np.array([0, 1, 2, 3]), np.zeros(4, np.int32), 2)
+    assert batch["background"].shape[0] == 1 and batch["background_index"].tolist() == [0, 0, 0, 0]
+    cfg = tiny_config(data, num_steps=3, val_every=0, checkpoint_every=3, log_every=1, batch_size=4,
+                      **{"optim.eps": 1e-6, "data.loader": "device"})
+    train_and_evaluate(cfg, tmp_path / "once")
+    # Every episode its own copy: U = 4 episodes, not fewer than the batch, so no index.
+    monkeypatch.setattr(memory, "distinct_backgrounds",
+                        lambda bg: (bg, np.arange(len(bg), dtype=np.int32)))
+    train_and_evaluate(cfg, tmp_path / "repeated")
+    once, repeated = _train_losses(tmp_path / "once"), _train_losses(tmp_path / "repeated")
+    assert sorted(once) == [1, 2, 3]
+    np.testing.assert_allclose([once[s] for s in once], [repeated[s] for s in once], rtol=1e-6)
+    for a, b in zip(_leaves(final_params(tmp_path / "once")), _leaves(final_params(tmp_path / "repeated"))):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
