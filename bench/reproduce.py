@@ -1,14 +1,14 @@
 """From nothing to the paper's simulation table: record, train seed-parallel, evaluate, tabulate.
 
-    # one GPU, Wavelet Policy and ACT on the same demonstrations
-    python bench/reproduce.py --tasks transfer_cube,insertion --methods wavelet,act --seeds 3 \\
-        --steps 3000 --image 240x320 --out runs/reproduce
+    # one GPU, Wavelet Policy and ACT on the same demonstrations (bfloat16, seeds one after another)
+    python bench/reproduce.py --tasks transfer_cube --methods wavelet,act --seeds 3 \\
+        --image 120x160 --steps 8000 --max-train-seconds 125 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python bench/reproduce.py --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
 
 Per task: the scripted demonstrations are recorded once (``envs.record.record_dataset``, batched on
 the default device) and shared by every method; per method: ``train_and_evaluate`` trains all seeds
-in one vmapped run (``config.num_seeds``) with batches sampled from accelerator memory
+in one run (``config.num_seeds``, ``--seed-axis``) with batches sampled from accelerator memory
 (``data.loader=device``, see docs/benchmarks.md for why), then ``evaluate_workdir`` runs every seed
 on the same ``--eval-episodes`` test episodes. Every phase is timed. Re-running the same command
 resumes: existing demonstrations are completed rather than re-recorded, training resumes from the
@@ -70,6 +70,8 @@ def run_config(task: str, method: str, args):
         c.image_size = tuple(args.image)
     c.num_seeds = args.seeds
     c.seed = args.seed
+    c.seed_axis = args.seed_axis
+    c.model.dtype = args.dtype
     if args.steps is not None:
         c.num_steps = args.steps
     c.data.episodes = args.episodes
@@ -131,6 +133,12 @@ def main(argv=None) -> int:
     p.add_argument("--methods", type=_list(METHODS), default=list(METHODS))
     p.add_argument("--seeds", type=int, default=3, help="seeds per method, trained in one vmapped run")
     p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--seed-axis", choices=("map", "vmap"), default="map",
+                   help="map: the seeds run one after another inside each step (compiles as fast as one "
+                        "seed); vmap: batched in one program (its compile outlasted 400 s at 480x640 on "
+                        "one H100, see docs/benchmarks.md)")
+    p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
+                   help="compute dtype; auto: bfloat16 on a GPU, float32 elsewhere (parameters stay float32)")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's, 100k)")
     p.add_argument("--image", type=hw_type(), default=None, help="camera image HxW (default: the config's; paper: 480x640)")
     p.add_argument("--episodes", type=int, default=50, help="demonstration episodes per task (paper: 50)")
@@ -147,6 +155,10 @@ def main(argv=None) -> int:
                    help="further config overrides for every run, e.g. --set optim.lr=3e-4")
     p.add_argument("--out", default="runs/reproduce", help="root of data, workdirs and the tables")
     args = p.parse_args(argv)
+    if args.dtype == "auto":
+        import jax
+
+        args.dtype = "bfloat16" if jax.default_backend() == "gpu" else "float32"
     for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -159,13 +171,13 @@ def main(argv=None) -> int:
     from wavelet_jax.train.config import check_config
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     try:
         configs = {(t, m): run_config(t, m, args) for t in args.tasks for m in args.methods}
     except (KeyError, ValueError) as e:
         p.error(f"--set: {e.args[0] if e.args else e}")
     for c in configs.values():
         check_config(c)  # every config error before any work
+    out.mkdir(parents=True, exist_ok=True)
     previous = {}
     if (out / "reproduce.json").exists():
         previous = json.loads((out / "reproduce.json").read_text())
