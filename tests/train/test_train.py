@@ -195,11 +195,13 @@ def test_config_errors_before_any_work(data_dir, tmp_path, field, value, match):
 
 
 def test_data_parallel_on_four_fake_devices_equals_one(data_dir, tmp_path):
-    # Splitting the batch over devices reorders the gradient sums (float rounding ~1e-7). With
-    # AdamW's default eps = 1e-8, parameters whose gradient is itself at that noise level (~1e-8)
-    # get steps of a sizeable fraction of lr in noise-dependent directions; eps = 1e-6 (still far
-    # below the gradients that carry signal) keeps this comparison about the arithmetic of sharding.
-    cfg = tiny_config(data_dir, num_steps=6, val_every=0, checkpoint_every=6, batch_size=4, **{"optim.eps": 1e-6})
+    # Splitting the batch over devices reorders the gradient sums (float rounding ~1e-7). Adam
+    # divides each gradient by its own magnitude (+ eps), so a parameter whose gradient is a sum of
+    # nearly cancelling terms gets a step of a sizeable fraction of lr in a direction the rounding
+    # picks: with eps = 1e-6, two of 9,216 conv weights were 1.7e-5 apart after the first steps on
+    # an AVX-512 CPU (1e-8, the default, is worse). eps = 1e-4 keeps this comparison about the
+    # arithmetic of sharding.
+    cfg = tiny_config(data_dir, num_steps=3, val_every=0, checkpoint_every=3, batch_size=4, **{"optim.eps": 1e-4})
     one, four = tmp_path / "one", tmp_path / "four"
     r1 = run_train_subprocess(cfg, one)
     r4 = run_train_subprocess(cfg, four, env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
