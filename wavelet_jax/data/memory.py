@@ -84,8 +84,14 @@ def distinct_backgrounds(background: np.ndarray) -> tuple[np.ndarray, np.ndarray
     appearance, index ``int32 [E]`` into them). A simulated task renders the same object-free scene
     for every episode, so U is 1 there."""
     seen: dict[bytes, int] = {}
-    index = np.array([seen.setdefault(b.tobytes(), len(seen)) for b in background], np.int32)
-    first = np.array([int(np.argmax(index == u)) for u in range(len(seen))], np.int64)
+    first: list[int] = []
+    index = np.zeros(len(background), np.int32)
+    for e, b in enumerate(background):
+        key = b.tobytes()
+        if key not in seen:
+            seen[key] = len(first)
+            first.append(e)
+        index[e] = seen[key]
     return background[first], index
 
 
@@ -106,7 +112,6 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
     chunk = actions[episode[:, None], jnp.minimum(steps, actions.shape[1] - 1)]  # [B, H, Da]
     out = {
         "images": images[episode, t],
-        "background": jnp.asarray(arrays["background"])[episode],
         "qpos": jnp.asarray(arrays["qpos"])[episode, t],
         "actions": jnp.where(valid[..., None], chunk, 0.0).astype(jnp.float32),
         "is_pad": ~valid,
@@ -114,6 +119,8 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
     if "background_unique" in arrays and arrays["background_unique"].shape[0] < episode.shape[0]:
         out["background"] = jnp.asarray(arrays["background_unique"])
         out["background_index"] = jnp.asarray(arrays["background_index"])[episode]
+    else:
+        out["background"] = jnp.asarray(arrays["background"])[episode]
     return out
 
 
