@@ -116,9 +116,13 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
         "actions": jnp.where(valid[..., None], chunk, 0.0).astype(jnp.float32),
         "is_pad": ~valid,
     }
-    if "background_unique" in arrays and arrays["background_unique"].shape[0] < episode.shape[0]:
-        out["background"] = jnp.asarray(arrays["background_unique"])
-        out["background_index"] = jnp.asarray(arrays["background_index"])[episode]
+    if "background_unique" in arrays:  # the per-episode "background" is then not needed
+        unique = jnp.asarray(arrays["background_unique"])
+        index = jnp.asarray(arrays["background_index"])[episode]
+        if unique.shape[0] < episode.shape[0]:
+            out["background"], out["background_index"] = unique, index
+        else:
+            out["background"] = unique[index]
     else:
         out["background"] = jnp.asarray(arrays["background"])[episode]
     return out
