@@ -22,11 +22,12 @@ def mixed(tmp_path_factory):
 def test_arrays_shapes_and_padding(mixed):
     arrays = memory.load_arrays(mixed, ["angle", "top"], "all", progress=False)
     assert arrays["images"].shape == (4, 17, 2, 16, 24, 3) and arrays["images"].dtype == np.uint8
-    assert arrays["background"].shape == (4, 2, 16, 24, 3)
+    background = arrays["background_unique"][arrays["background_index"]]
+    assert "background" not in arrays and background.shape == (4, 2, 16, 24, 3)
     assert arrays["qpos"].shape == (4, 17, 14) and arrays["actions"].dtype == np.float32
     np.testing.assert_array_equal(arrays["lengths"], [12, 17, 9, 14])
     assert not arrays["images"][2, 9:].any() and not arrays["actions"][0, 12:].any()
-    np.testing.assert_array_equal(arrays["background"][3], arrays["images"][3, 0])  # ACT fallback
+    np.testing.assert_array_equal(background[3], arrays["images"][3, 0])  # ACT fallback
     with pytest.raises(MemoryError, match=r"needs .* GiB of images \(4 episodes x 17 steps x 2 cameras x 16x24\)"):
         memory.load_arrays(mixed, ["angle", "top"], "all", max_bytes=1000, progress=False)
     train = memory.load_arrays(mixed, ["top"], "train", val_fraction=0.25, progress=False)
@@ -61,7 +62,7 @@ def test_distinct_backgrounds():
     np.testing.assert_array_equal(unique, np.stack([a, b]))
     np.testing.assert_array_equal(unique[index], bg)
     # As many distinct as samples (or more): the batch keeps one background per sample.
-    arrays = {"images": np.zeros((5, 3, 2, 4, 5, 3), np.uint8), "background": bg, "qpos": np.zeros((5, 3, 14)),
+    arrays = {"images": np.zeros((5, 3, 2, 4, 5, 3), np.uint8), "qpos": np.zeros((5, 3, 14)),
               "actions": np.zeros((5, 3, 14)), "lengths": np.full(5, 3, np.int32),
               "background_unique": unique, "background_index": index}
     one = memory.gather_samples(arrays, np.array([1, 3]), np.array([0, 2]), 2)

@@ -40,10 +40,10 @@ def load_arrays(
     """Reads the episodes of ``split`` into stacked arrays (same split as the grain pipeline).
 
     Returns (E episodes, Tm = longest length, C cameras):
-      images uint8 [E, Tm, C, H, W, 3] (zeros past each length), background uint8 [E, C, H, W, 3]
-      (stored background or first frame), qpos f32 [E, Tm, Dq], actions f32 [E, Tm, Da],
-      lengths int32 [E], and the distinct backgrounds: background_unique uint8 [U, C, H, W, 3] with
-      background_index int32 [E] (``background[e] == background_unique[background_index[e]]``).
+      images uint8 [E, Tm, C, H, W, 3] (zeros past each length), qpos f32 [E, Tm, Dq],
+      actions f32 [E, Tm, Da], lengths int32 [E], and the backgrounds (stored background or first
+      frame) as the distinct ones, background_unique uint8 [U, C, H, W, 3], with background_index
+      int32 [E]: episode e's is ``background_unique[background_index[e]]``.
     Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
     """
     infos = pipeline.select_episodes(
@@ -57,9 +57,9 @@ def load_arrays(
             f"{data_dir}: split '{split}' needs {nbytes / 2**30:.2f} GiB of images "
             f"({E} episodes x {Tm} steps x {C} cameras x {H}x{W}), over max_bytes={max_bytes / 2**30:.2f} GiB"
         )
+    background = np.zeros((E, C, H, W, 3), np.uint8)
     out = {
         "images": np.zeros((E, Tm, C, H, W, 3), np.uint8),
-        "background": np.zeros((E, C, H, W, 3), np.uint8),
         "qpos": np.zeros((E, Tm, infos[0].qpos_dim), np.float32),
         "actions": np.zeros((E, Tm, infos[0].action_dim), np.float32),
         "lengths": np.array([i.length for i in infos], np.int32),
@@ -72,10 +72,10 @@ def load_arrays(
             for c, cam in enumerate(cameras):
                 out["images"][e, :T, c] = f[f"{ep.IMAGES}/{cam}"][()]
                 if info.has_background:
-                    out["background"][e, c] = f[f"{ep.BACKGROUND}/{cam}"][()]
+                    background[e, c] = f[f"{ep.BACKGROUND}/{cam}"][()]
                 else:  # ACT's files: first frame, as the grain source does
-                    out["background"][e, c] = out["images"][e, 0, c]
-    out["background_unique"], out["background_index"] = distinct_backgrounds(out["background"])
+                    background[e, c] = out["images"][e, 0, c]
+    out["background_unique"], out["background_index"] = distinct_backgrounds(background)
     return out
 
 
@@ -100,9 +100,9 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
 
     Returns images/background uint8 [B, C, H, W, 3], qpos f32 [B, Dq], actions f32 [B, H, Da]
     (zeros past the episode end) and is_pad bool [B, H]. When ``arrays`` holds fewer distinct
-    backgrounds than B (``background_unique``, from ``load_arrays``), "background" is those U
-    images instead, with "background_index" int32 [B] naming each sample's: the policy then encodes
-    U images, not B (see ``WaveletPolicy.__call__``).
+    backgrounds than B (``background_unique``), "background" is those U images instead, with
+    "background_index" int32 [B] naming each sample's: the policy then encodes U images, not B
+    (see ``WaveletPolicy.__call__``).
     """
     episode = jnp.asarray(episode, jnp.int32)
     t = jnp.asarray(t, jnp.int32)
@@ -116,15 +116,12 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
         "actions": jnp.where(valid[..., None], chunk, 0.0).astype(jnp.float32),
         "is_pad": ~valid,
     }
-    if "background_unique" in arrays:  # the per-episode "background" is then not needed
-        unique = jnp.asarray(arrays["background_unique"])
-        index = jnp.asarray(arrays["background_index"])[episode]
-        if unique.shape[0] < episode.shape[0]:
-            out["background"], out["background_index"] = unique, index
-        else:
-            out["background"] = unique[index]
+    unique = jnp.asarray(arrays["background_unique"])
+    index = jnp.asarray(arrays["background_index"])[episode]
+    if unique.shape[0] < episode.shape[0]:
+        out["background"], out["background_index"] = unique, index
     else:
-        out["background"] = jnp.asarray(arrays["background"])[episode]
+        out["background"] = unique[index]
     return out
 
 

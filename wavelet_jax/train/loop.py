@@ -242,7 +242,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     nproc, pid = jax.process_count(), jax.process_index()
     if on_device:
         arrays = data_memory.load_arrays(data_dir, cameras, "train", **_loader_kwargs(config))
-        del arrays["background"]  # gather_samples reads background_unique / background_index
         arrays = jax.device_put(arrays, layout.replicated)
         data_keys = jax.device_put(_data_keys(seeds), layout.state)
         data_iter = None
