@@ -37,7 +37,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.aux_cam_dim = 32
     c.aux_qpos_dim = 56
     c.num_tokens = 39  # L
-    c.condense_kernel = 3  # 300 -> 39 token condensation as in the public release
+    c.condense_kernel = 3  # 300 -> 39 token condensation as in the public release (0: none, num_tokens = h*w)
     c.view_dim = 64  # d_v; 64 * N_c before the view projection
     # World Prior Memory.
     c.use_wpm = True

@@ -43,6 +43,8 @@ def test_config_dict_keys_are_policy_config_fields():
         ({"norm": "batch"}, "norm 'batch'"),
         ({"dtype": "int8"}, "dtype 'int8'"),
         ({"num_heads": 5}, "not divisible by num_heads 5"),
+        ({"condense_kernel": 0}, "15x20 trunk positions of a 480x640 image as tokens, so num_tokens must be 300, got 39"),
+        ({"condense_kernel": -1}, "condense_kernel must be >= 1"),
     ],
 )
 def test_bad_config_raises(override, match):
@@ -200,6 +202,7 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
         {"use_wpm": False, "wavelet": "db5"},
         {"wavelet": "sym5", "norm": "frozen_bn"},
         {"wavelet": "bior2.4", "levels": 2, "shared_backbone": True, "num_cameras": 2, "scan_layers": False},
+        {"condense_kernel": 0, "num_tokens": 4},  # no condensation: the 2x2 trunk positions are the tokens
     ],
     ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()),
 )
@@ -220,6 +223,7 @@ def test_variants_run(tiny_cfg, helpers, override):
         assert "backbone" in params and "backbones_0" not in params
     if cfg.norm == "frozen_bn":
         assert "batch_stats" in variables
+    assert ("condense" in params["tokenizer"]) == (cfg.condense_kernel > 0)
     if not cfg.scan_layers:
         assert "layers_0" in params["encoder"] and "layers" not in params["encoder"]
     # Training mode (dropout on), so each variant's dropout paths run too.

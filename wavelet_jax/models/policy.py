@@ -72,7 +72,7 @@ class PolicyConfig(ModelConfigMixin):
     aux_cam_dim: int = 32  # learned camera-view embedding channels
     aux_qpos_dim: int = 56  # robot-state embedding channels (128 + 32 + 56 = 216)
     num_tokens: int = 39  # L
-    condense_kernel: int = 3
+    condense_kernel: int = 3  # 0: no condensation, the h*w trunk positions are the tokens (L = h*w)
     view_dim: int = 64  # d_v
     # World Prior Memory.
     use_wpm: bool = True
@@ -103,9 +103,19 @@ class PolicyConfig(ModelConfigMixin):
             raise ValueError(f"PolicyConfig.image_size must be (height, width) > 0, got {self.image_size}")
         for name in ("num_cameras", "qpos_dim", "action_dim", "horizon", "levels", "num_tokens", "view_dim",
                      "d_model", "num_heads", "ff_dim", "token_dim", "backbone_width", "memory_tokens",
-                     "memory_fused_dim", "dec_layers", "condense_kernel"):
+                     "memory_fused_dim", "dec_layers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.condense_kernel) < 0:
+            raise ValueError(f"PolicyConfig.condense_kernel must be >= 1 (or 0: no condensation), got {self.condense_kernel}")
+        if self.condense_kernel == 0:
+            h, w = self.feature_grid
+            if self.num_tokens != h * w:
+                raise ValueError(
+                    f"PolicyConfig.condense_kernel = 0 passes the {h}x{w} trunk positions of a "
+                    f"{self.image_size[0]}x{self.image_size[1]} image as tokens, so num_tokens must be {h * w}, "
+                    f"got {self.num_tokens}"
+                )
         if self.horizon % (2**self.levels):
             raise ValueError(
                 f"PolicyConfig.horizon H = {self.horizon} is not divisible by 2**S = {2**self.levels} "

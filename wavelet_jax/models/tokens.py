@@ -85,6 +85,7 @@ class VisualTokenizer(nn.Module):
 
     ``__call__(features [B, h, w, C], aux [B, h, w, A])``: concat -> 1x1 conv to ``token_dim`` ->
     flatten ``h*w`` tokens -> condense to ``L`` -> Dense to ``d_v`` -> LayerNorm.
+    ``condense_kernel = 0`` skips the condensation (an ablation): the ``h*w`` positions are the tokens.
     """
 
     token_dim: int = 512
@@ -100,7 +101,10 @@ class VisualTokenizer(nn.Module):
         b, h, w, f = x.shape
         self.sow("intermediates", "fused_map", x)
         x = x.reshape(b, h * w, f)
-        x = TokenCondenser(self.num_tokens, self.condense_kernel, self.dtype, name="condense")(x)
+        if self.condense_kernel:
+            x = TokenCondenser(self.num_tokens, self.condense_kernel, self.dtype, name="condense")(x)
+        elif h * w != self.num_tokens:
+            raise ValueError(f"no condensation: the {h}x{w} trunk map gives {h * w} tokens, not num_tokens = {self.num_tokens}")
         x = nn.Dense(self.view_dim, dtype=self.dtype, name="view_proj")(x)
         return nn.LayerNorm(dtype=self.dtype, name="norm")(x)
 
