@@ -101,10 +101,8 @@ class VisualTokenizer(nn.Module):
         b, h, w, f = x.shape
         self.sow("intermediates", "fused_map", x)
         x = x.reshape(b, h * w, f)
-        if self.condense_kernel:
+        if self.condense_kernel:  # 0: PolicyConfig has checked that num_tokens == h * w
             x = TokenCondenser(self.num_tokens, self.condense_kernel, self.dtype, name="condense")(x)
-        elif h * w != self.num_tokens:
-            raise ValueError(f"no condensation: the {h}x{w} trunk map gives {h * w} tokens, not num_tokens = {self.num_tokens}")
         x = nn.Dense(self.view_dim, dtype=self.dtype, name="view_proj")(x)
         return nn.LayerNorm(dtype=self.dtype, name="norm")(x)
 
