@@ -39,6 +39,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.num_tokens = 39  # L
     c.condense_kernel = 3  # 300 -> 39 token condensation as in the public release (0: none, num_tokens = h*w)
     c.view_dim = 64  # d_v; 64 * N_c before the view projection
+    c.qpos_token = False  # True: robot state also as one encoder token (a diagnostic; the paper uses the aux map only)
     # World Prior Memory.
     c.use_wpm = True
     c.memory_tokens = 8  # K (paper silent; our choice)
@@ -122,6 +123,7 @@ def act_model_config() -> ml_collections.ConfigDict:
     c.dec_layers = 1  # ACT builds 7 but uses only the first layer's output
     c.cvae_layers = 4
     c.latent_dim = 32
+    c.use_cvae = True  # False: no CVAE encoder, z = 0 in training too, no KL term (ACT's own ablation)
     c.dropout = 0.1
     c.dtype = "float32"
     c.remat = False

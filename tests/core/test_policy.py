@@ -88,6 +88,32 @@ def test_paper_data_flow_shapes():
     assert "background_encoder" in variables["params"]["world_memory"]
 
 
+def test_qpos_token_adds_one_encoder_token_that_carries_the_robot_state(tiny_cfg, helpers):
+    cfg = dataclasses.replace(tiny_cfg, qpos_token=True, dropout=0.0)
+    model = WaveletPolicy(cfg)
+    b = helpers.make_inputs(cfg, batch=2, seed=5)
+    variables = helpers.host_variables(model, b["images"], b["qpos"], b["background"])
+    run = helpers.fast_jit(lambda v, q: model.apply(v, b["images"], q, b["background"], mutable=["intermediates"]))
+    out, state = run(variables, b["qpos"])
+    assert state["intermediates"]["H_t"][0].shape == (2, cfg.memory_tokens + 1 + cfg.num_tokens, cfg.d_model)
+    # With the aux map's robot-state channels zeroed, the qpos still reaches the actions through
+    # the token, and only through it.
+    params = jax.tree.map(lambda x: x, variables["params"])
+    aux = params["auxiliary"]
+    aux_q = [k for k in aux if "qpos" in k]
+    assert aux_q, sorted(aux)
+    for k in aux_q:
+        aux[k] = jax.tree.map(jnp.zeros_like, aux[k])
+    v2 = {**variables, "params": params}
+    a1, _ = run(v2, b["qpos"])
+    a2, _ = run(v2, b["qpos"] + 1.0)
+    assert float(jnp.abs(a1 - a2).max()) > 1e-4
+    params["qpos_proj"] = jax.tree.map(jnp.zeros_like, params["qpos_proj"])
+    a1, _ = run(v2, b["qpos"])
+    a2, _ = run(v2, b["qpos"] + 1.0)
+    np.testing.assert_allclose(np.asarray(a1), np.asarray(a2), rtol=1e-5, atol=1e-5)
+
+
 # ------------------------------------------------------------------------------------------------
 # Entry points: the per-step path never touches the background encoder
 # ------------------------------------------------------------------------------------------------
@@ -203,6 +229,7 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
         {"wavelet": "sym5", "norm": "frozen_bn"},
         {"wavelet": "bior2.4", "levels": 2, "shared_backbone": True, "num_cameras": 2, "scan_layers": False},
         {"condense_kernel": 0, "num_tokens": 4},  # no condensation: the 2x2 trunk positions are the tokens
+        {"qpos_token": True},  # the robot state also as one encoder token
     ],
     ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()),
 )
@@ -224,6 +251,7 @@ def test_variants_run(tiny_cfg, helpers, override):
     if cfg.norm == "frozen_bn":
         assert "batch_stats" in variables
     assert ("condense" in params["tokenizer"]) == (cfg.condense_kernel > 0)
+    assert ("qpos_proj" in params) == cfg.qpos_token
     if not cfg.scan_layers:
         assert "layers_0" in params["encoder"] and "layers" not in params["encoder"]
     # Training mode (dropout on), so each variant's dropout paths run too.

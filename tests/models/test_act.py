@@ -105,6 +105,38 @@ def test_act_loss_is_l1_plus_ten_kl(tiny):
     np.testing.assert_allclose(float(loss), float(m["l1"]) + 10.0 * float(m["kl"]), rtol=1e-6)
 
 
+def test_act_without_cvae_trains_on_l1_alone_with_z_zero():
+    """``use_cvae=False`` (ACT's own ablation): no CVAE parameters, a KL of exactly 0, so the loss
+    is the L1; training decodes with z = 0, the same latent as the rollouts."""
+    import dataclasses
+
+    from wavelet_jax.train.policies import ACTPolicyDef
+
+    cfg = dataclasses.replace(TINY, use_cvae=False)
+    model = ACT(cfg)
+    images, qpos, actions, is_pad = _inputs(cfg)
+    keys = {k: jax.random.key(i, impl="rbg") for i, k in enumerate(("params", "dropout", "latent"))}
+    variables = jit(model.init)(keys, images, qpos, actions, is_pad)
+    params = variables["params"]
+    assert not any(k.startswith(("cvae", "cls_embed", "latent_proj")) for k in params)
+    assert count_params(params) < count_params(jax.eval_shape(ACT(TINY).init, keys, images, qpos, actions, is_pad)["params"])
+    pdef = ACTPolicyDef(name="act", cfg=cfg, kl_weight=10.0)
+    batch = dict(images=images, qpos=qpos, actions=actions, is_pad=is_pad)
+    loss, m = jit(pdef.loss, static_argnames="train")(params, pdef.consts(variables), batch, jax.random.key(3), train=True)
+    assert float(m["kl"]) == 0.0 and float(loss) == float(m["l1"]) > 0
+    # Training mode with dropout off is the z = 0 decode: the latent key changes nothing.
+    no_drop = dataclasses.replace(cfg, dropout=0.0)
+    fwd = jit(lambda v, k: ACT(no_drop).apply(v, images, qpos, actions, is_pad, train=True,
+                                                rngs={"dropout": jax.random.key(0), "latent": k})[0])
+    t1, t2 = fwd(variables, jax.random.key(1)), fwd(variables, jax.random.key(2))
+    np.testing.assert_array_equal(np.asarray(t1), np.asarray(t2))
+    z0 = jnp.zeros((2, cfg.latent_dim))
+    decoded = jit(lambda v: ACT(no_drop).apply(v, images, qpos, z0, method="decode"))(variables)
+    np.testing.assert_allclose(t1, decoded, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="use_cvae=False"):
+        model.apply(variables, qpos, actions, is_pad, method="posterior")
+
+
 # --------------------------------------------------------------------------------------------------
 # Inference path: prior mean z = 0, deterministic; training samples z
 # --------------------------------------------------------------------------------------------------

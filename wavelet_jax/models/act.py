@@ -75,6 +75,7 @@ class ACTConfig(ModelConfigMixin):
     dec_layers: int = 1  # ACT nominally 7, only the first one's output is used (see module doc)
     cvae_layers: int = 4  # CVAE (action-sequence) encoder depth
     latent_dim: int = 32
+    use_cvae: bool = True  # False: no CVAE encoder; z = 0 in training as at test time, so the KL is 0
     dropout: float = 0.1
     # Compute.
     dtype: str = "float32"  # compute dtype; parameters are always float32
@@ -231,6 +232,8 @@ class ACT(nn.Module):
         self.encoder = DetrEncoder(cfg, cfg.enc_layers)
         self.decoder = DetrDecoder(cfg, cfg.dec_layers)
         self.action_head = nn.Dense(cfg.action_dim, dtype=dt)
+        if not cfg.use_cvae:
+            return
         # CVAE encoder over [CLS, qpos, action sequence].
         self.cls_embed = self.param("cls_embed", _embed_init, (1, cfg.d_model))
         self.cvae_qpos_proj = nn.Dense(cfg.d_model, dtype=dt)
@@ -244,6 +247,8 @@ class ACT(nn.Module):
         """CVAE encoder: qpos ``[B, D_q]``, actions ``[B, H, D]``, is_pad ``[B, H]`` ->
         ``(mu, logvar)``, float32 ``[B, latent_dim]`` each."""
         cfg = self.cfg
+        if not cfg.use_cvae:
+            raise ValueError("ACT.posterior: this ACTConfig has use_cvae=False, so there is no CVAE encoder")
         dt = cfg.compute_dtype
         b = qpos.shape[0]
         if tuple(actions.shape) != (b, cfg.horizon, cfg.action_dim):
@@ -310,6 +315,9 @@ class ACT(nn.Module):
         cfg.check_images(images, "images")
         b = images.shape[0]
         cfg.check_qpos(qpos, b)
+        if not cfg.use_cvae:  # no posterior: mu = logvar = 0 (N(0, I) itself, KL 0) and z = 0 always
+            mu = jnp.zeros((b, cfg.latent_dim), jnp.float32)
+            return self.decode(images, qpos, mu, train=train), mu, mu
         mu, logvar = self.posterior(qpos, actions, is_pad, train=train)
         if train:
             eps = jax.random.normal(self.make_rng("latent"), mu.shape, jnp.float32)

@@ -74,6 +74,7 @@ class PolicyConfig(ModelConfigMixin):
     num_tokens: int = 39  # L
     condense_kernel: int = 3  # 0: no condensation, the h*w trunk positions are the tokens (L = h*w)
     view_dim: int = 64  # d_v
+    qpos_token: bool = False  # also give the encoder the robot state as one token of its own (as ACT does)
     # World Prior Memory.
     use_wpm: bool = True
     memory_tokens: int = 8  # K
@@ -158,6 +159,8 @@ class WaveletPolicy(nn.Module):
         self.auxiliary = AuxiliaryMap(cfg.num_cameras, cfg.aux_pos_dim, cfg.aux_cam_dim, cfg.aux_qpos_dim, dtype=dt)
         self.tokenizer = VisualTokenizer(cfg.token_dim, cfg.num_tokens, cfg.condense_kernel, cfg.view_dim, dtype=dt)
         self.view_proj = nn.Dense(cfg.d_model, dtype=dt)
+        if cfg.qpos_token:
+            self.qpos_proj = nn.Dense(cfg.d_model, dtype=dt)
         if cfg.use_wpm:
             self.world_memory = WorldPriorMemory(
                 background_encoder=EfficientNetB0(
@@ -289,7 +292,10 @@ class WaveletPolicy(nn.Module):
         deterministic = not train
 
         x_t = self.visual_tokens(images, qpos)
-        x = jnp.concatenate([memory.astype(dt), x_t], axis=1)  # [M_wp; X_t]
+        parts = [memory.astype(dt), x_t]  # [M_wp; X_t]
+        if cfg.qpos_token:  # [M_wp; q_t; X_t]
+            parts.insert(1, self.qpos_proj(qpos.astype(dt))[:, None])
+        x = jnp.concatenate(parts, axis=1)
         x = x + jnp.asarray(sine_encoding_1d(x.shape[1], cfg.d_model), dt)  # P_enc
         h_t = self.encoder(x, deterministic=deterministic)
         self.sow("intermediates", "H_t", h_t)
