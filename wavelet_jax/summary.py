@@ -35,7 +35,7 @@ _FLOW = (
     ("view_descriptors", "background descriptors m^(c), concatenated"),
     ("m_wp", "fused scene vector m_wp"),
     ("M_wp", "memory tokens"),
-    ("H_t", "encoder memory over [M_wp; X_t]"),
+    ("H_t", "encoder memory over [M_wp; X_t] ([M_wp; q_t; X_t] with qpos_token)"),
     ("Z", "horizon-aligned latent action tokens"),
     ("subbands", "wavelet subbands [U_S, V_S, ..., V_1]"),
     ("decoded_subbands", "SE2MD outputs Pi_R(Dec_R(.))"),
