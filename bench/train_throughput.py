@@ -2,11 +2,14 @@
 
   python bench/train_throughput.py [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
       [--seeds 1,4,10] [--seed-axis vmap|map] [--backgrounds 0|U] [--repeats 20] [--variant cpu]
+      [--count-only]
       [--out bench/results/train_throughput.json]
 
 The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
 model and the optimizer, not the input pipeline. Reports, per compute dtype, samples/s at one seed
 and, per seed count S, the wall time of one vmapped step of S seeds and its ratio to one seed.
+Each row also carries XLA's floating-point operation count of the compiled step and the rate it
+implies (TFLOP/s), which says how close the step runs to the accelerator's arithmetic peak.
 """
 
 from __future__ import annotations
@@ -20,6 +23,19 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import machine, seed_stacked_train_setup, time_fn, write_result  # noqa: E402
 from wavelet_jax.cli import hw_type  # noqa: E402
+
+
+def step_flops(compiled) -> float | None:
+    """XLA's count of floating-point operations in one call of ``compiled`` (None where the backend
+    gives no estimate). Convolutions and matmuls count 2 per multiply-add."""
+    try:
+        cost = compiled.cost_analysis()
+    except Exception:  # some backends do not implement it
+        return None
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per program
+        cost = cost[0] if cost else {}
+    flops = (cost or {}).get("flops")
+    return float(flops) if flops and flops > 0 else None
 
 
 def main(argv=None) -> int:
@@ -41,6 +57,9 @@ def main(argv=None) -> int:
     p.add_argument("--variant", default="",
                    help="config variants / key=value pairs as after configs/insertion.py: (e.g. 'cpu' or "
                         "'cpu,model.depthwise=conv'); --image and --batch still apply")
+    p.add_argument("--count-only", action="store_true",
+                   help="only count the step's floating-point operations (XLA's estimate of the lowered "
+                        "program): no compile, no timing; quick on any machine, even at 480x640")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
     if not 0 <= args.backgrounds < args.batch:
@@ -70,6 +89,10 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         state, batch, step = setup(dtype, num_seeds)
         t1 = time.perf_counter()
+        if args.count_only:
+            flops = step_flops(step.lower(state, batch))
+            tqdm.write(f"{dtype} x{num_seeds} seeds: {flops or 0:.4g} FLOP per step")
+            return dict(flops_per_step=flops, flops_per_sample=flops / (num_seeds * args.batch) if flops else None)
         step = step.lower(state, batch).compile()  # compiled ahead, so its time is reported apart
         t2 = time.perf_counter()
         tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
@@ -80,11 +103,13 @@ def main(argv=None) -> int:
             jax.block_until_ready(m["loss"])
 
         t = time_fn(run, warmup=2, repeats=args.repeats)
-        return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1)
+        flops = step_flops(step)
+        return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
+                    flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None)
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,
-              "backgrounds": args.backgrounds, "dtypes": {}, "seeds": {}}
+              "backgrounds": args.backgrounds, "count_only": args.count_only, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):
@@ -95,13 +120,17 @@ def main(argv=None) -> int:
         else:
             result["seeds"][str(s)] = done[(dtype, s)]
         write_result(args.out, result)  # after every job, so a run stopped at a time limit keeps the rest
+    if args.count_only:
+        write_result(args.out, result)
+        return 0
     one = result["seeds"].get("1") or result["dtypes"].get(args.seed_dtype)  # one seed in the seed dtype
     if one:
         for s, r in result["seeds"].items():
             r["cost_vs_one_seed"] = r["median_s"] / one["median_s"]
-    print(f"{'what':>22} {'ms/step':>9} {'samples/s':>10}")
+    print(f"{'what':>22} {'ms/step':>9} {'samples/s':>10} {'TFLOP/s':>8}")
     for d, r in result["dtypes"].items():
-        print(f"{'1 seed ' + d:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}")
+        tf = f"{r['tflops_per_s']:8.2f}" if r.get("tflops_per_s") else f"{'-':>8}"
+        print(f"{'1 seed ' + d:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f} {tf}")
     for s, r in result["seeds"].items():
         print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  x{r.get('cost_vs_one_seed', 1):.2f}")
     write_result(args.out, result)
