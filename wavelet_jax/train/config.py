@@ -87,11 +87,33 @@ _RUN_FIELDS = ("task", "policy", "cameras", "image_size", "horizon", "seed", "nu
 
 
 def config_fingerprint(config: ml_collections.ConfigDict) -> dict:
+    """The fields of ``config`` that define a run, for comparing a workdir's ``config.json`` with
+    the config a resumed run is given. The model section is compared as the policy resolves it,
+    field defaults filled in, so a ``config.json`` written before a model field existed matches
+    a config holding that field at its default (the checkpoints are the same network)."""
     out = {}
     for k in _RUN_FIELDS:
         if k in config:
             v = config[k]
             v = v.to_dict() if hasattr(v, "to_dict") else v
             out[k] = v
+    if "model" in out:
+        out["model"] = _resolved_model(config, out["model"])
     # A JSON round trip makes tuples and lists compare equal (config.json holds lists).
     return json.loads(json.dumps(out))
+
+
+def _resolved_model(config: ml_collections.ConfigDict, raw: dict) -> dict:
+    """``config.model`` with the defaults of its policy's model config filled in; the raw fields
+    where the policy cannot build it (its own check then reports the problem)."""
+    from wavelet_jax.models.act import ACTConfig
+    from wavelet_jax.models.policy import PolicyConfig
+    from wavelet_jax.train.policies import model_config_from
+
+    cls = {"wavelet": PolicyConfig, "act": ACTConfig}.get(config.get("policy", "wavelet"))
+    if cls is None:
+        return raw
+    try:  # from_dict refuses unknown keys, so every raw field is among the resolved ones
+        return cls.from_dict(model_config_from(config)).to_dict()
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return raw

@@ -1,0 +1,58 @@
+"""A workdir's config.json against the config a resumed run is given.
+
+A run recorded before a model field existed must still resume when the new field holds its
+default (the network and its checkpoints are the same), and must be refused when it does not.
+"""
+
+from __future__ import annotations
+
+import json
+
+import ml_collections
+import numpy as np
+import pytest
+
+from configs import common
+from wavelet_jax.data.stats import NormStats
+from wavelet_jax.train.config import ConfigError, config_fingerprint
+from wavelet_jax.train.loop import _write_config
+
+STATS = NormStats(*(f(14, np.float32) for f in (np.zeros, np.ones, np.zeros, np.ones)))
+
+
+def _older_config_json(workdir, arg: str, drop: str) -> None:
+    """config.json as a version without ``model.<drop>`` wrote it."""
+    c = common.get_config("insertion", arg)
+    _write_config(workdir, c, STATS, [0])
+    meta = json.loads((workdir / "config.json").read_text())
+    assert drop in meta["config"]["model"]
+    del meta["config"]["model"][drop]
+    (workdir / "config.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("arg, field, other", [("smoke", "qpos_token", True), ("act,smoke", "use_cvae", False)])
+def test_field_added_later_resumes_at_its_default(tmp_path, arg, field, other):
+    _older_config_json(tmp_path, arg, field)
+    _write_config(tmp_path, common.get_config("insertion", arg), STATS, [0])  # the same run: accepted
+    # config.json is rewritten with the field, and the same config still matches it
+    assert field in json.loads((tmp_path / "config.json").read_text())["config"]["model"]
+
+    _older_config_json(tmp_path, arg, field)
+    changed = common.get_config("insertion", f"{arg},model.{field}={other}")
+    with pytest.raises(ConfigError, match=r"different config \(fields \['model'\]\)"):
+        _write_config(tmp_path, changed, STATS, [0])
+
+
+def test_changed_model_field_is_a_different_run(tmp_path):
+    _write_config(tmp_path, common.get_config("insertion", "smoke"), STATS, [0])
+    with pytest.raises(ConfigError, match="different config"):
+        _write_config(tmp_path, common.get_config("insertion", "smoke,model.d_model=48"), STATS, [0])
+
+
+def test_fingerprint_fills_defaults_only_for_the_model():
+    c = common.get_config("insertion", "smoke")
+    raw = c.to_dict()
+    del raw["model"]["qpos_token"]
+    assert config_fingerprint(ml_collections.ConfigDict(raw)) == config_fingerprint(c)
+    raw["batch_size"] = int(c.batch_size) + 1
+    assert config_fingerprint(ml_collections.ConfigDict(raw)) != config_fingerprint(c)
