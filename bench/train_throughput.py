@@ -8,8 +8,9 @@
 The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
 model and the optimizer, not the input pipeline. Reports, per compute dtype, samples/s at one seed
 and, per seed count S, the wall time of one vmapped step of S seeds and its ratio to one seed.
-Each row also carries XLA's floating-point operation count of the compiled step and the rate it
-implies (TFLOP/s), which says how close the step runs to the accelerator's arithmetic peak.
+Each row also carries XLA's floating-point operation count of the lowered step and the rate it
+implies (TFLOP/s), which says how close the step runs to the accelerator's arithmetic peak (not
+for several seeds under ``--seed-axis map``: XLA counts the body of the seed loop once).
 """
 
 from __future__ import annotations
@@ -25,15 +26,14 @@ from bench.common import machine, seed_stacked_train_setup, time_fn, write_resul
 from wavelet_jax.cli import hw_type  # noqa: E402
 
 
-def step_flops(compiled) -> float | None:
-    """XLA's count of floating-point operations in one call of ``compiled`` (None where the backend
-    gives no estimate). Convolutions and matmuls count 2 per multiply-add."""
+def step_flops(program) -> float | None:
+    """XLA's count of floating-point operations in one call of ``program`` (a lowered step; None
+    where no estimate is given). Convolutions and matmuls count 2 per multiply-add. XLA counts a
+    loop body once, whatever its trip count."""
     try:
-        cost = compiled.cost_analysis()
+        cost = program.cost_analysis()
     except Exception:  # some backends do not implement it
         return None
-    if isinstance(cost, (list, tuple)):  # older jax: one dict per program
-        cost = cost[0] if cost else {}
     flops = (cost or {}).get("flops")
     return float(flops) if flops and flops > 0 else None
 
@@ -85,15 +85,23 @@ def main(argv=None) -> int:
         step = jax.jit(over_seeds(one_step, layout, args.seed_axis), donate_argnums=0)
         return jax.device_put(state), jax.device_put(batch), step
 
+    def count(lowered, num_seeds: int) -> float | None:
+        # The lowered program's count is the model's arithmetic (its ResNet18 forward matches the
+        # published 1.8 GMAC at 224x224, scaled); a compiled program's depends on the backend's
+        # rewrites (4x the lowered count for the tiny model on XLA's CPU backend).
+        # seed_axis=map runs the seeds in a loop, whose body XLA counts once: no count then.
+        return step_flops(lowered) if args.seed_axis == "vmap" or num_seeds == 1 else None
+
     def measure(dtype: str, num_seeds: int) -> dict:
         t0 = time.perf_counter()
         state, batch, step = setup(dtype, num_seeds)
         t1 = time.perf_counter()
+        lowered = step.lower(state, batch)
         if args.count_only:
-            flops = step_flops(step.lower(state, batch))
+            flops = count(lowered, num_seeds)
             tqdm.write(f"{dtype} x{num_seeds} seeds: {flops or 0:.4g} FLOP per step")
             return dict(flops_per_step=flops, flops_per_sample=flops / (num_seeds * args.batch) if flops else None)
-        step = step.lower(state, batch).compile()  # compiled ahead, so its time is reported apart
+        step = lowered.compile()  # compiled ahead, so its time is reported apart
         t2 = time.perf_counter()
         tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
         holder = [state]
@@ -103,7 +111,7 @@ def main(argv=None) -> int:
             jax.block_until_ready(m["loss"])
 
         t = time_fn(run, warmup=2, repeats=args.repeats)
-        flops = step_flops(step)
+        flops = count(lowered, num_seeds)
         return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
                     flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None)
 
@@ -121,8 +129,7 @@ def main(argv=None) -> int:
             result["seeds"][str(s)] = done[(dtype, s)]
         write_result(args.out, result)  # after every job, so a run stopped at a time limit keeps the rest
     if args.count_only:
-        write_result(args.out, result)
-        return 0
+        return 0  # written after the last job
     one = result["seeds"].get("1") or result["dtypes"].get(args.seed_dtype)  # one seed in the seed dtype
     if one:
         for s, r in result["seeds"].items():

@@ -104,16 +104,11 @@ def config_fingerprint(config: ml_collections.ConfigDict) -> dict:
 
 
 def _resolved_model(config: ml_collections.ConfigDict, raw: dict) -> dict:
-    """``config.model`` with the defaults of its policy's model config filled in; the raw fields
-    where the policy cannot build it (its own check then reports the problem)."""
-    from wavelet_jax.models.act import ACTConfig
-    from wavelet_jax.models.policy import PolicyConfig
-    from wavelet_jax.train.policies import model_config_from
+    """``config.model`` as its policy builds it (defaults filled in); the raw fields where the
+    policy cannot be built (``check_config`` reports why)."""
+    from wavelet_jax.train.policies import build_policy
 
-    cls = {"wavelet": PolicyConfig, "act": ACTConfig}.get(config.get("policy", "wavelet"))
-    if cls is None:
-        return raw
-    try:  # from_dict refuses unknown keys, so every raw field is among the resolved ones
-        return cls.from_dict(model_config_from(config)).to_dict()
+    try:
+        return build_policy(config).cfg.to_dict()
     except (ValueError, TypeError, KeyError, AttributeError):
         return raw
