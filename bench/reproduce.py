@@ -141,7 +141,7 @@ def main(argv=None) -> int:
                    help="compute dtype; auto: bfloat16 on a GPU, float32 elsewhere (parameters stay float32)")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's, 100k)")
     p.add_argument("--image", type=hw_type(), default=None, help="camera image HxW (default: the config's; paper: 480x640)")
-    p.add_argument("--episodes", type=int, default=50, help="demonstration episodes per task (paper: 50)")
+    p.add_argument("--episodes", type=int, default=100, help="demonstration episodes per task (paper: 100)")
     p.add_argument("--record-batch", type=int, default=50, help="episodes simulated at once while recording")
     p.add_argument("--eval-episodes", type=int, default=100, help="test episodes per seed")
     p.add_argument("--eval-batch", type=int, default=100, help="test episodes simulated at once")
