@@ -33,6 +33,10 @@ flags.DEFINE_integer("eval_seed", None, "Seed of the test-episode spawns (defaul
 flags.DEFINE_string("image", "120x160", "Image size HxW for --policy scripted.")
 flags.DEFINE_list("cameras", None, "Cameras: checked against the workdir's; for --policy scripted the cameras "
                   "rendered (none: physics only, no video).")
+flags.DEFINE_string("execution", None, "How predicted chunks become actions: ensemble, ensemble:K (temporal "
+                    "ensembling, weights exp(-K i)) or chunk:N (execute N actions, then query again; chunk:1 "
+                    "queries every step). Default: the run config's eval.execution. An override writes to "
+                    "<workdir>/eval/<checkpoint>_<ensembleK|chunkN> unless --out is given.")
 flags.DEFINE_integer("episode_length", None, "Control steps per test episode (default: the run's, else the task's).")
 flags.DEFINE_integer("recorder_seed", None, "--policy scripted: run the recorder's attempts of this seed "
                      "(envs.record) instead of the --eval_seed test episodes.")
@@ -61,14 +65,15 @@ def main(argv):
         elif FLAGS.sweep:
             r = sweep(FLAGS.sweep, out=FLAGS.out or "runs/sweep", episodes=FLAGS.episodes, seeds=FLAGS.seeds,
                       checkpoint=FLAGS.checkpoint, table_color=FLAGS.table_color, wpm_occlusion=FLAGS.wpm_occlusion,
-                      batch_size=FLAGS.batch_size, eval_seed=FLAGS.eval_seed)
+                      batch_size=FLAGS.batch_size, eval_seed=FLAGS.eval_seed, execution=FLAGS.execution)
             print(open(f"{r['out']}/sweep.md").read())
             return 0
         elif FLAGS.workdir:
             r = evaluate_workdir(FLAGS.workdir, episodes=FLAGS.episodes, seeds=FLAGS.seeds, checkpoint=FLAGS.checkpoint,
                                  table_color=FLAGS.table_color, wpm_occlusion=FLAGS.wpm_occlusion, video=FLAGS.video,
                                  out=FLAGS.out, batch_size=FLAGS.batch_size, task=FLAGS.task, eval_seed=FLAGS.eval_seed,
-                                 cameras=FLAGS.cameras, episode_length=FLAGS.episode_length)
+                                 cameras=FLAGS.cameras, episode_length=FLAGS.episode_length,
+                                 execution=FLAGS.execution)
         else:
             raise EvaluationError("give --workdir, --sweep or --policy scripted --task T")
     except (EvaluationError, ArgumentValueError) as e:

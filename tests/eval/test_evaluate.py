@@ -228,6 +228,37 @@ def test_bad_input_errors(smoke_workdir, tmp_path, no_rollout):
     assert "'a,b'" in err(seeds="a,b")
     assert "--episodes" in err(episodes=0)
     assert "--video" in err(video=-1)
+    for bad in ("chunk:0", "chunk:x", "ensemble:-1", "nearest"):
+        assert f"--execution {bad!r}" in err(execution=bad)
+
+
+def test_execution_override_reaches_the_rollout(smoke_workdir, monkeypatch):
+    """``execution="chunk:1"`` replaces the run config's ensembling in the rollout, is recorded in
+    eval.json and writes next to, not over, the default evaluation."""
+    import numpy as np
+
+    from wavelet_jax.evaluation import evaluate as ev
+
+    seen = []
+
+    def fake_rollout(env, ctrl, execution, video_episodes=0):
+        seen.append(execution)
+        return "rollout"
+
+    def fake_episodes(rollout, variables, episodes, bs, eval_seed, progress=None):
+        assert rollout == "rollout"
+        return {"stages": np.array([[True, True, False]] * episodes)}
+
+    monkeypatch.setattr(ev, "make_rollout", fake_rollout)
+    monkeypatch.setattr(ev, "run_episodes", fake_episodes)
+    r = evaluate_workdir(smoke_workdir, episodes=2, checkpoint="latest", progress=False, execution="chunk:1")
+    assert seen == [harness.Execution(mode="chunk", chunk_steps=1)]
+    out = smoke_workdir / "eval" / "latest_chunk1"
+    saved = json.loads((out / "eval.json").read_text())
+    assert saved["execution"] == {"mode": "chunk", "k": 0.01, "chunk_steps": 1}
+    assert r["table"]["stages"]["Lift"]["mean"] == 100.0 and r["table"]["stages"]["Transfer"]["mean"] == 0.0
+    evaluate_workdir(smoke_workdir, episodes=2, checkpoint="latest", progress=False)  # the config's own
+    assert seen[-1] == harness.Execution(mode="ensemble", k=0.01)
 
 
 def test_parse_occlusion_accepts_good_ranges():

@@ -23,7 +23,8 @@ from tqdm.auto import tqdm
 from wavelet_jax.evaluation import report
 from wavelet_jax.evaluation.harness import Execution, PolicyController, make_rollout, run_episodes
 
-__all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep", "parse_occlusion", "execution_of"]
+__all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep", "parse_occlusion", "execution_of",
+           "parse_execution", "execution_tag"]
 
 
 class EvaluationError(ValueError):
@@ -68,10 +69,33 @@ def _check_color(color: str | None) -> None:
         raise EvaluationError(f"--table-color {color!r} is not one of {_table_colors()}")
 
 
-def execution_of(config) -> Execution:
+def execution_of(config, override: str | None = None) -> Execution:
+    """The run config's rollout execution, or ``override`` (see ``parse_execution``)."""
+    if override is not None:
+        return parse_execution(override)
     ev = config.get("eval", {})
     return Execution(mode=ev.get("execution", "ensemble"), k=float(ev.get("ensemble_k", 0.01)),
                      chunk_steps=int(ev.get("chunk_steps", 10)))
+
+
+def parse_execution(text: str) -> Execution:
+    """``ensemble`` | ``ensemble:K`` (temporal ensembling, weights exp(-K i)) | ``chunk:N`` (execute
+    N actions of each predicted chunk, then query again; ``chunk:1`` queries every step and executes
+    the first action) -> ``Execution``."""
+    mode, _, arg = str(text).strip().partition(":")
+    try:
+        if mode == "ensemble":
+            return Execution(mode="ensemble", k=float(arg) if arg else 0.01)
+        if mode == "chunk":
+            return Execution(mode="chunk", chunk_steps=int(arg) if arg else 10)
+    except ValueError as e:
+        raise EvaluationError(f"--execution {text!r}: {e}") from None
+    raise EvaluationError(f"--execution {text!r}: give ensemble, ensemble:K or chunk:N (e.g. chunk:1)")
+
+
+def execution_tag(e: Execution) -> str:
+    """A short name of an execution for output directories: ensemble0.01, chunk10."""
+    return f"ensemble{e.k:g}" if e.mode == "ensemble" else f"chunk{e.chunk_steps}"
 
 
 def parse_seeds(seeds: str | Sequence[int] | None, available: int) -> list[int] | None:
@@ -134,11 +158,14 @@ def evaluate_workdir(
     eval_seed: int | None = None,
     episode_length: int | None = None,
     progress: bool = True,
+    execution: str | None = None,
 ) -> dict:
     """Evaluates each selected seed of a workdir on the same ``episodes`` test episodes.
 
     ``episode_length``: control steps per test episode (default: the run config's ``env``, else
-    the task's own length). Raises ``EvaluationError`` for bad input before any simulation.
+    the task's own length). ``execution``: how predicted chunks become actions (``parse_execution``;
+    default: the run config's ``eval.execution``); an override writes to ``eval/<checkpoint>_<tag>``
+    unless ``out`` is given. Raises ``EvaluationError`` for bad input before any simulation.
     """
     from wavelet_jax.train import checkpoint as ckpt
 
@@ -150,6 +177,8 @@ def evaluate_workdir(
         raise EvaluationError(f"--episode_length must be >= 1, got {episode_length}")
     if video < 0:
         raise EvaluationError(f"--video must be >= 0, got {video}")
+    if execution is not None:
+        parse_execution(execution)  # bad input fails before any loading or simulation
     workdir = Path(workdir)
     try:
         meta = ckpt.load_meta(workdir)
@@ -177,7 +206,8 @@ def evaluate_workdir(
     env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
                     **_env_overrides(config, table_color, occlusion, episode_length))
     ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
-    execution = execution_of(config)
+    exec_override = execution
+    execution = execution_of(config, exec_override)
     bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
     rollout = make_rollout(env, ctrl, execution, video_episodes=min(video, bs))
     eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
@@ -199,7 +229,9 @@ def evaluate_workdir(
         "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
         "device": jax.devices()[0].device_kind,
     }
-    out = Path(out) if out is not None else workdir / "eval" / f"{pol.source}"
+    if out is None:
+        out = workdir / "eval" / (pol.source if exec_override is None else f"{pol.source}_{execution_tag(execution)}")
+    out = Path(out)
     return _write_outputs(out, title, table, extra, frames, curves, env.stage_names,
                           fps=int(round(1.0 / env.control_dt)))
 
