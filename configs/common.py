@@ -40,6 +40,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.condense_kernel = 3  # 300 -> 39 token condensation as in the public release (0: none, num_tokens = h*w)
     c.view_dim = 64  # d_v; 64 * N_c before the view projection
     c.qpos_token = False  # True: robot state also as one encoder token (a diagnostic; the paper uses the aux map only)
+    c.query_pos_every_layer = False  # True: decoder positions in every decoder layer, DETR style (a diagnostic)
     # World Prior Memory.
     c.use_wpm = True
     c.memory_tokens = 8  # K (paper silent; our choice)

@@ -230,6 +230,9 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
         {"wavelet": "bior2.4", "levels": 2, "shared_backbone": True, "num_cameras": 2, "scan_layers": False},
         {"condense_kernel": 0, "num_tokens": 4},  # no condensation: the 2x2 trunk positions are the tokens
         {"qpos_token": True},  # the robot state also as one encoder token
+        {"query_pos_every_layer": True},  # decoder positions in every decoder layer (DETR style)
+        {"query_pos_every_layer": True, "use_wavelet": False},
+        {"query_pos_every_layer": True, "use_se2md": False},
     ],
     ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()),
 )

@@ -39,6 +39,33 @@ def test_parallel_decoders_equal_separate_decoders(helpers):
     assert k.shape[0] == len(lengths) and not np.allclose(k[0], k[1])
 
 
+def test_positions_in_every_layer(helpers):
+    """``pos`` goes to every decoder layer: ParallelDecoders with per-decoder positions equal
+    separate decoders given theirs, and positions change the output (unlike a zero ``pos``)."""
+    lengths = [2, 5]
+    d, longest, batch = 16, 5, 2
+    rng = np.random.default_rng(4)
+    seqs = [jnp.asarray(rng.normal(size=(batch, n, d)), jnp.float32) for n in lengths]
+    pos = [jnp.asarray(rng.normal(size=(n, d)), jnp.float32) for n in lengths]
+    memory = jnp.asarray(rng.normal(size=(batch, 7, d)), jnp.float32)
+    pad = lambda a, axis: jnp.pad(a, [(0, longest - a.shape[axis]) if i == axis else (0, 0) for i in range(a.ndim)])  # noqa: E731
+    x = jnp.stack([pad(s, 1) for s in seqs])
+    p = jnp.stack([pad(q, 0) for q in pos])
+    valid = jnp.asarray(np.arange(longest)[None] < np.asarray(lengths)[:, None])
+    par = ParallelDecoders(len(lengths), 2, d, 4, 32, dropout=0.0, scan=False)
+    variables = helpers.host_variables(par, x, memory, valid)
+    out = helpers.fast_jit(lambda v, *a: par.apply(v, *a, pos=p))(variables, x, memory, valid)
+    single = TransformerDecoder(2, d, 4, 32, dropout=0.0, scan=False)
+    run_single = helpers.fast_jit(lambda v, s, q: single.apply(v, s, memory, pos=q))
+    for i, s in enumerate(seqs):
+        p_i = {"params": jax.tree.map(lambda a: a[i], variables["params"]["decoders"]["decoder"])}
+        ref = run_single(p_i, s, pos[i])
+        np.testing.assert_allclose(out[i, :, : lengths[i]], ref, rtol=1e-5, atol=1e-5)
+        without = helpers.fast_jit(single.apply)(p_i, s, memory)
+        assert not np.allclose(ref, without, atol=1e-3)  # the positions do reach the layers
+        np.testing.assert_allclose(run_single(p_i, s, jnp.zeros_like(pos[i])), without, rtol=1e-5, atol=1e-5)
+
+
 def test_scanned_and_unrolled_stacks_agree(helpers):
     x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 6, 16)), jnp.float32)
     scanned = TransformerEncoder(3, 16, 4, 32, dropout=0.0)

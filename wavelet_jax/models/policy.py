@@ -75,6 +75,9 @@ class PolicyConfig(ModelConfigMixin):
     condense_kernel: int = 3  # 0: no condensation, the h*w trunk positions are the tokens (L = h*w)
     view_dim: int = 64  # d_v
     qpos_token: bool = False  # also give the encoder the robot state as one token of its own (as ACT does)
+    # Diagnostic: the decoders' positions (P_R, or the no_wavelet decoder's) also added to the queries
+    # (and self-attention keys) of every decoder layer, DETR's / ACT's placement; the paper adds them once.
+    query_pos_every_layer: bool = False
     # World Prior Memory.
     use_wpm: bool = True
     memory_tokens: int = 8  # K
@@ -255,7 +258,9 @@ class WaveletPolicy(nn.Module):
         """Latent action tokens ``Z [B, H, d]`` -> reconstructed latent ``U_hat^(0) [B, H, d]``."""
         cfg = self.cfg
         if not cfg.use_wavelet:
-            y = self.decoder(z + self.decoder_pos.astype(z.dtype), h_t, deterministic=deterministic)
+            pos = self.decoder_pos.astype(z.dtype)
+            y = self.decoder(z + pos, h_t, deterministic=deterministic,
+                             pos=pos if cfg.query_pos_every_layer else None)
             return self.decoder_proj(y)
         bands = wavelets.analysis(z, cfg.wavelet, cfg.levels, axis=1)
         self.sow("intermediates", "subbands", tuple(bands))
@@ -265,10 +270,16 @@ class WaveletPolicy(nn.Module):
             longest = max(lengths)
             padded = jnp.stack([jnp.pad(q, ((0, 0), (0, longest - q.shape[1]), (0, 0))) for q in queries])
             valid = jnp.asarray(np.arange(longest)[None, :] < np.asarray(lengths)[:, None])  # [R, longest]
-            y = self.band_proj(self.se2md_decoders(padded, h_t, valid, deterministic=deterministic))
+            pos = None
+            if cfg.query_pos_every_layer:
+                pos = jnp.stack([jnp.pad(p.astype(padded.dtype), ((0, longest - p.shape[0]), (0, 0)))
+                                 for p in self.band_pos])  # [R, longest, d]
+            y = self.band_proj(self.se2md_decoders(padded, h_t, valid, deterministic=deterministic, pos=pos))
             preds = [y[r, :, :n] for r, n in enumerate(lengths)]
         else:
-            y = self.shared_proj(self.shared_decoder(jnp.concatenate(queries, axis=1), h_t, deterministic=deterministic))
+            pos = jnp.concatenate([p.astype(h_t.dtype) for p in self.band_pos]) if cfg.query_pos_every_layer else None
+            y = self.shared_proj(self.shared_decoder(jnp.concatenate(queries, axis=1), h_t, deterministic=deterministic,
+                                                     pos=pos))
             splits = [sum(lengths[: r + 1]) for r in range(len(lengths) - 1)]
             preds = jnp.split(y, splits, axis=1)
         self.sow("intermediates", "decoded_subbands", tuple(preds))

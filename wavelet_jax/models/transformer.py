@@ -121,9 +121,11 @@ class EncoderLayer(nn.Module):
 class DecoderLayer(nn.Module):
     """Post-norm decoder layer: self-attention, cross-attention to ``memory``, feed-forward.
 
-    ``__call__(x [B, n, d], (memory [B, N, d], valid [n] bool or None)) -> (x, None)`` (scan-shaped;
-    memory and mask broadcast). ``valid`` marks real query tokens; padded ones are hidden from the
-    self-attention keys, so the real tokens' outputs do not depend on the padding.
+    ``__call__(x [B, n, d], (memory [B, N, d], valid [n] bool or None, pos [n, d] or None)) -> (x, None)``
+    (scan-shaped; memory, mask and positions broadcast). ``valid`` marks real query tokens; padded
+    ones are hidden from the self-attention keys, so the real tokens' outputs do not depend on the
+    padding. ``pos`` (optional) is added to the queries and keys of the self-attention and to the
+    queries of the cross-attention (DETR's placement), values unchanged.
     """
 
     d_model: int
@@ -135,12 +137,18 @@ class DecoderLayer(nn.Module):
 
     @nn.compact
     def __call__(self, x, context):
-        memory, valid = context
+        memory, valid, pos = context if len(context) == 3 else (*context, None)
         drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=self.deterministic)  # noqa: E731
         att = lambda name: _attention(name, self.num_heads, self.d_model, self.dropout, self.deterministic, self.dtype)  # noqa: E731
         mask = None if valid is None else valid[None, None, None, :]  # [1, 1, 1(q), n(k)]
-        x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(att("self_attn")(x, x, mask=mask)))
-        x = nn.LayerNorm(dtype=self.dtype, name="norm2")(x + drop(att("cross_attn")(x, memory)))
+        if pos is None:
+            x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(att("self_attn")(x, x, mask=mask)))
+            x = nn.LayerNorm(dtype=self.dtype, name="norm2")(x + drop(att("cross_attn")(x, memory)))
+        else:
+            qk = x + pos.astype(x.dtype)
+            x = nn.LayerNorm(dtype=self.dtype, name="norm1")(x + drop(att("self_attn")(qk, qk, x, mask=mask)))
+            x = nn.LayerNorm(dtype=self.dtype, name="norm2")(
+                x + drop(att("cross_attn")(x + pos.astype(x.dtype), memory)))
         f = FeedForward(self.d_model, self.ff_dim, self.dropout, self.deterministic, self.dtype, name="ff")(x)
         x = nn.LayerNorm(dtype=self.dtype, name="norm3")(x + drop(f))
         return x, None
@@ -213,11 +221,12 @@ class TransformerDecoder(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, memory, deterministic: bool = True, valid=None):
+    def __call__(self, x, memory, deterministic: bool = True, valid=None, pos=None):
         if self.num_layers < 1:
             raise ValueError(f"TransformerDecoder needs at least one layer, got num_layers = {self.num_layers}")
         args = (self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype)
-        return _run_layers(DecoderLayer, self.num_layers, self.scan, self.remat, args, x, (memory, valid))
+        context = (memory, valid) if pos is None else (memory, valid, pos)
+        return _run_layers(DecoderLayer, self.num_layers, self.scan, self.remat, args, x, context)
 
 
 class _DecoderWithMode(nn.Module):
@@ -234,10 +243,10 @@ class _DecoderWithMode(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, memory, valid):
+    def __call__(self, x, memory, valid, pos=None):
         dec = TransformerDecoder(self.num_layers, self.d_model, self.num_heads, self.ff_dim, self.dropout,
                                  self.remat, self.scan, self.dtype, name="decoder")
-        return dec(x, memory, deterministic=self.deterministic, valid=valid)
+        return dec(x, memory, deterministic=self.deterministic, valid=valid, pos=pos)
 
 
 class ParallelDecoders(nn.Module):
@@ -261,7 +270,8 @@ class ParallelDecoders(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, memory, valid, deterministic: bool = True):
+    def __call__(self, x, memory, valid, deterministic: bool = True, pos=None):
+        """``pos`` (optional, ``[n, L, d]``): decoder i's positions in every layer (``DecoderLayer``)."""
         if x.shape[0] != self.num_decoders or valid.shape != x.shape[:1] + x.shape[2:3]:
             raise ValueError(
                 f"ParallelDecoders: x {x.shape} / valid {valid.shape} do not match num_decoders = {self.num_decoders}"
@@ -270,12 +280,13 @@ class ParallelDecoders(nn.Module):
             _DecoderWithMode,
             variable_axes={"params": 0},
             split_rngs={"params": True, "dropout": True},
-            in_axes=(0, None, 0),
+            in_axes=(0, None, 0) if pos is None else (0, None, 0, 0),
             out_axes=0,
             axis_size=self.num_decoders,
         )
+        args = (x, memory, valid) if pos is None else (x, memory, valid, pos)
         return vmapped(self.num_layers, self.d_model, self.num_heads, self.ff_dim, self.dropout, self.remat,
-                       self.scan, deterministic, self.dtype, name="decoders")(x, memory, valid)
+                       self.scan, deterministic, self.dtype, name="decoders")(*args)
 
 
 class CrossAttentionBlock(nn.Module):
