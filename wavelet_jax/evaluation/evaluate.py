@@ -206,10 +206,9 @@ def evaluate_workdir(
     env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
                     **_env_overrides(config, table_color, occlusion, episode_length))
     ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
-    exec_override = execution
-    execution = execution_of(config, exec_override)
+    run_exec = execution_of(config, execution)
     bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
-    rollout = make_rollout(env, ctrl, execution, video_episodes=min(video, bs))
+    rollout = make_rollout(env, ctrl, run_exec, video_episodes=min(video, bs))
     eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
     per_seed, frames, curves, t0 = [], None, None, time.time()
     bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
@@ -225,12 +224,12 @@ def evaluate_workdir(
     extra = {
         "workdir": str(workdir), "task": config.task, "method": config.policy, "seeds": pol.seeds,
         "checkpoint": pol.source, "step": pol.step, "episodes": episodes, "eval_seed": eval_seed,
-        "execution": execution.__dict__, "table_color": table_color or config.env.get("table_color", "default"),
+        "execution": run_exec.__dict__, "table_color": table_color or config.env.get("table_color", "default"),
         "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
         "device": jax.devices()[0].device_kind,
     }
     if out is None:
-        out = workdir / "eval" / (pol.source if exec_override is None else f"{pol.source}_{execution_tag(execution)}")
+        out = workdir / "eval" / (pol.source if execution is None else f"{pol.source}_{execution_tag(run_exec)}")
     out = Path(out)
     return _write_outputs(out, title, table, extra, frames, curves, env.stage_names,
                           fps=int(round(1.0 / env.control_dt)))
