@@ -44,7 +44,7 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
 
     from wavelet_jax.data import pipeline
     from wavelet_jax.train import checkpoint as ckpt
-    from wavelet_jax.train.loop import _loader_kwargs, data_dir_of
+    from wavelet_jax.train.loop import loader_kwargs, data_dir_of
     from wavelet_jax.train.state import normalize_batch
 
     workdir = Path(workdir)
@@ -57,10 +57,9 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
     @jax.jit
     def errors(variables, batch):
         nb = normalize_batch(stats, batch)
-        backgrounds = nb.get("background")
-        if backgrounds is not None and "background_index" in nb:
-            backgrounds = backgrounds[nb["background_index"]]
-        memory = pdef.encode_world(variables, backgrounds)
+        memory = pdef.encode_world(variables, nb.get("background"))
+        if "background_index" in nb:  # distinct backgrounds, each encoded once (as in training)
+            memory = memory[nb["background_index"]]
         pred = pdef.act(variables, nb["images"], nb["qpos"], memory).astype(jnp.float32)
         keep = (~nb["is_pad"].astype(bool)).astype(jnp.float32)[..., None]  # [B, H, 1]
         norm_err = jnp.abs(pred - nb["actions"]) * keep
@@ -68,7 +67,7 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
         return norm_err.sum(0), raw_err.sum(0), keep.sum(0)[:, 0]  # [H, D], [H, D], [H]
 
     ds = pipeline.make_dataset(data_dir, tuple(config.cameras), horizon, batch_size, split="val",
-                               **_loader_kwargs(config))
+                               **loader_kwargs(config))
     norm_sum = raw_sum = count = None
     n_batches, batch_l1 = 0, []
     for vb in tqdm(ds, total=batches or None, desc=f"val {workdir.name}", unit="batch", disable=not progress):
@@ -79,7 +78,7 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
         norm_sum, raw_sum, count = (n, r, c) if norm_sum is None else (norm_sum + n, raw_sum + r, count + c)
         n_batches += 1
     if not n_batches:
-        raise SystemExit(f"error: {data_dir}: the validation split yields no batch of {batch_size}")
+        raise ValueError(f"{data_dir}: the validation split yields no batch of {batch_size}")
     dims = norm_sum.shape[1]
     per_t = norm_sum.sum(1) / np.maximum(count, 1) / dims  # [H]
     per_dim = norm_sum.sum(0) / max(count.sum(), 1)  # [D]
@@ -131,7 +130,7 @@ def main(argv=None) -> int:
     for name, wd in runs.items():
         try:
             out["runs"][name] = breakdown(wd, args.checkpoint, args.seed, args.batches)
-        except CheckpointError as e:
+        except (CheckpointError, ValueError) as e:
             print(f"error: --run {name}={wd}: {e}", file=sys.stderr)
             return 1
         print(table(name, out["runs"][name]), flush=True)

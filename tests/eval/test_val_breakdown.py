@@ -10,10 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO))
+from bench.val_breakdown import breakdown
 
-from bench.val_breakdown import breakdown  # noqa: E402
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_breakdown_matches_the_recorded_validation(smoke_workdir):

@@ -69,10 +69,7 @@ def _check_color(color: str | None) -> None:
         raise EvaluationError(f"--table-color {color!r} is not one of {_table_colors()}")
 
 
-def execution_of(config, override: str | None = None) -> Execution:
-    """The run config's rollout execution, or ``override`` (see ``parse_execution``)."""
-    if override is not None:
-        return parse_execution(override)
+def execution_of(config) -> Execution:
     ev = config.get("eval", {})
     return Execution(mode=ev.get("execution", "ensemble"), k=float(ev.get("ensemble_k", 0.01)),
                      chunk_steps=int(ev.get("chunk_steps", 10)))
@@ -177,8 +174,7 @@ def evaluate_workdir(
         raise EvaluationError(f"--episode_length must be >= 1, got {episode_length}")
     if video < 0:
         raise EvaluationError(f"--video must be >= 0, got {video}")
-    if execution is not None:
-        parse_execution(execution)  # bad input fails before any loading or simulation
+    override = None if execution is None else parse_execution(execution)  # fails before any loading
     workdir = Path(workdir)
     try:
         meta = ckpt.load_meta(workdir)
@@ -206,7 +202,7 @@ def evaluate_workdir(
     env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
                     **_env_overrides(config, table_color, occlusion, episode_length))
     ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
-    run_exec = execution_of(config, execution)
+    run_exec = override or execution_of(config)
     bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
     rollout = make_rollout(env, ctrl, run_exec, video_episodes=min(video, bs))
     eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
@@ -229,7 +225,7 @@ def evaluate_workdir(
         "device": jax.devices()[0].device_kind,
     }
     if out is None:
-        out = workdir / "eval" / (pol.source if execution is None else f"{pol.source}_{execution_tag(run_exec)}")
+        out = workdir / "eval" / (pol.source if override is None else f"{pol.source}_{execution_tag(override)}")
     out = Path(out)
     return _write_outputs(out, title, table, extra, frames, curves, env.stage_names,
                           fps=int(round(1.0 / env.control_dt)))

@@ -137,7 +137,7 @@ class DecoderLayer(nn.Module):
 
     @nn.compact
     def __call__(self, x, context):
-        memory, valid, pos = context if len(context) == 3 else (*context, None)
+        memory, valid, pos = context
         drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=self.deterministic)  # noqa: E731
         att = lambda name: _attention(name, self.num_heads, self.d_model, self.dropout, self.deterministic, self.dtype)  # noqa: E731
         mask = None if valid is None else valid[None, None, None, :]  # [1, 1, 1(q), n(k)]
@@ -225,8 +225,7 @@ class TransformerDecoder(nn.Module):
         if self.num_layers < 1:
             raise ValueError(f"TransformerDecoder needs at least one layer, got num_layers = {self.num_layers}")
         args = (self.d_model, self.num_heads, self.ff_dim, self.dropout, deterministic, self.dtype)
-        context = (memory, valid) if pos is None else (memory, valid, pos)
-        return _run_layers(DecoderLayer, self.num_layers, self.scan, self.remat, args, x, context)
+        return _run_layers(DecoderLayer, self.num_layers, self.scan, self.remat, args, x, (memory, valid, pos))
 
 
 class _DecoderWithMode(nn.Module):
@@ -280,13 +279,12 @@ class ParallelDecoders(nn.Module):
             _DecoderWithMode,
             variable_axes={"params": 0},
             split_rngs={"params": True, "dropout": True},
-            in_axes=(0, None, 0) if pos is None else (0, None, 0, 0),
+            in_axes=(0, None, 0, 0),  # pos None: an empty tree, nothing mapped
             out_axes=0,
             axis_size=self.num_decoders,
         )
-        args = (x, memory, valid) if pos is None else (x, memory, valid, pos)
         return vmapped(self.num_layers, self.d_model, self.num_heads, self.ff_dim, self.dropout, self.remat,
-                       self.scan, deterministic, self.dtype, name="decoders")(*args)
+                       self.scan, deterministic, self.dtype, name="decoders")(x, memory, valid, pos)
 
 
 class CrossAttentionBlock(nn.Module):

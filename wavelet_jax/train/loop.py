@@ -102,7 +102,8 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> Path:
     return data_dir
 
 
-def _loader_kwargs(config) -> dict:
+def loader_kwargs(config) -> dict:
+    """The episode split and image size every reader of a run's dataset must share with training."""
     return dict(
         val_fraction=float(config.data.val_fraction),
         split_seed=int(config.data.split_seed),
@@ -196,7 +197,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     # ---- data --------------------------------------------------------------------------------
     data_dir = ensure_dataset(config)
-    train_infos = pipeline.select_episodes(data_dir, cameras, "train", **_loader_kwargs(config))
+    train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
     stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
     _write_config(workdir, config, stats, seeds)
 
@@ -241,7 +242,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     on_device = config.data.get("loader", "grain") == "device"
     nproc, pid = jax.process_count(), jax.process_index()
     if on_device:
-        arrays = data_memory.load_arrays(data_dir, cameras, "train", **_loader_kwargs(config))
+        arrays = data_memory.load_arrays(data_dir, cameras, "train", **loader_kwargs(config))
         arrays = jax.device_put(arrays, layout.replicated)
         data_keys = jax.device_put(_data_keys(seeds), layout.state)
         data_iter = None
@@ -249,7 +250,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         data_iter = pipeline.make_loader(
             data_dir, cameras, H, B // nproc, seed=seeds, split="train",
             num_workers=int(config.data.num_workers), shard=(pid, nproc) if nproc > 1 else None,
-            **_loader_kwargs(config),
+            **loader_kwargs(config),
         )
 
     # ---- resume or start -------------------------------------------------------------------
@@ -303,7 +304,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     def validate(step):
         nonlocal state
-        val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **_loader_kwargs(config))
+        val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
         l1_sum = np.zeros(S)
         count = np.zeros(S)
         limit = int(config.val_batches)
