@@ -14,7 +14,10 @@ prior mean z = 0, as in rollouts). The absolute error of the non-padded steps is
 - per chunk step t = 0 .. H-1 (normalised units), and in bins of 5 steps;
 - per action dimension (left arm joints 0-5, left gripper 6, right arm 7-12, right gripper 13),
   in normalised units and in the action's own units (radians for joints, the gripper's
-  normalised opening).
+  normalised opening);
+- and, as a reference per chunk step, the error of holding still: every step of the chunk set to
+  the current qpos (``hold_l1_per_step``, normalised units; ALOHA's actions are joint targets in
+  qpos's own layout, so this is the error a policy that ignores the images would start from).
 
 Writes the JSON (with the machine) and prints one table per run.
 """
@@ -64,18 +67,26 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
         keep = (~nb["is_pad"].astype(bool)).astype(jnp.float32)[..., None]  # [B, H, 1]
         norm_err = jnp.abs(pred - nb["actions"]) * keep
         raw_err = jnp.abs(stats.unnormalize_actions(pred) - batch["actions"]) * keep
-        return norm_err.sum(0), raw_err.sum(0), keep.sum(0)[:, 0]  # [H, D], [H, D], [H]
+        if batch["qpos"].shape[-1] == pred.shape[-1]:  # actions are joint targets laid out as qpos
+            hold = stats.normalize_actions(batch["qpos"].astype(jnp.float32))[:, None, :]  # [B, 1, D]
+            hold_err = jnp.abs(hold - nb["actions"]) * keep
+        else:
+            hold_err = jnp.full_like(norm_err, jnp.nan)
+        return norm_err.sum(0), raw_err.sum(0), hold_err.sum(0), keep.sum(0)[:, 0]  # [H, D] x 3, [H]
 
     ds = pipeline.make_dataset(data_dir, tuple(config.cameras), horizon, batch_size, split="val",
                                **loader_kwargs(config))
-    norm_sum = raw_sum = count = None
+    norm_sum = raw_sum = hold_sum = count = None
     n_batches, batch_l1 = 0, []
     for vb in tqdm(ds, total=batches or None, desc=f"val {workdir.name}", unit="batch", disable=not progress):
         if batches and n_batches >= batches:
             break
-        n, r, c = (np.asarray(x, np.float64) for x in errors(variables, vb))
+        n, r, h, c = (np.asarray(x, np.float64) for x in errors(variables, vb))
         batch_l1.append(n.sum() / max(c.sum() * n.shape[1], 1))  # the batch's masked L1, as validated
-        norm_sum, raw_sum, count = (n, r, c) if norm_sum is None else (norm_sum + n, raw_sum + r, count + c)
+        if norm_sum is None:
+            norm_sum, raw_sum, hold_sum, count = n, r, h, c
+        else:
+            norm_sum, raw_sum, hold_sum, count = norm_sum + n, raw_sum + r, hold_sum + h, count + c
         n_batches += 1
     if not n_batches:
         raise ValueError(f"{data_dir}: the validation split yields no batch of {batch_size}")
@@ -94,6 +105,8 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
         "val_l1_as_trained": float(np.mean(batch_l1)),
         "l1_per_step": per_t.tolist(), "valid_per_step": count.astype(int).tolist(), "l1_per_5_steps": bins,
         "l1_per_dim": per_dim.tolist(), "l1_raw_per_dim": per_dim_raw.tolist(), "groups": groups,
+        # None where qpos and actions differ in size (holding still is then undefined).
+        "hold_l1_per_step": None if np.isnan(hold_sum).any() else (hold_sum.sum(1) / np.maximum(count, 1) / dims).tolist(),
     }
 
 
@@ -102,7 +115,11 @@ def table(name: str, r: dict) -> str:
              f"validation L1 {r['l1']:.4f}",
              "  L1 per chunk steps: " + ", ".join(f"{k}: {v:.3f}" for k, v in r["l1_per_5_steps"].items()),
              "  L1 per group (normalised / own units): "
-             + ", ".join(f"{k}: {v['l1']:.3f} / {v['l1_raw']:.4f}" for k, v in r["groups"].items())]
+             + ", ".join(f"{k}: {v['l1']:.3f} / {v['l1_raw']:.4f}" for k, v in r["groups"].items()),
+             "  L1 at chunk steps 0 / 1 / 2: " + " / ".join(f"{v:.3f}" for v in r["l1_per_step"][:3])]
+    if r["hold_l1_per_step"] is not None:
+        lines[-1] += "; holding still (actions = current qpos): " + " / ".join(
+            f"{v:.3f}" for v in r["hold_l1_per_step"][:3])
     return "\n".join(lines)
 
 

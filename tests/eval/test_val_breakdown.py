@@ -33,6 +33,29 @@ def test_breakdown_matches_the_recorded_validation(smoke_workdir):
     assert list(r["l1_per_5_steps"]) == ["0-4", "5-9", "10-14", "15-15"]
     assert set(r["groups"]) == {"left arm", "left gripper", "right arm", "right gripper"}
     assert r["groups"]["left gripper"]["l1"] == pytest.approx(r["l1_per_dim"][6])
+    # The holding-still reference, recomputed here in numpy from the same validation batches.
+    assert np.allclose(r["hold_l1_per_step"], _hold_still_per_step(smoke_workdir, 2), rtol=1e-5, atol=1e-7)
+    assert r["hold_l1_per_step"][0] > 0
+
+
+def _hold_still_per_step(workdir, batches):
+    from wavelet_jax.data import pipeline
+    from wavelet_jax.train import checkpoint as ckpt
+    from wavelet_jax.train.loop import data_dir_of, loader_kwargs
+
+    pol = ckpt.load_policy(workdir, "latest", [0])
+    config, stats = pol.config, pol.stats
+    ds = pipeline.make_dataset(data_dir_of(config), tuple(config.cameras), int(config.horizon),
+                               int(config.batch_size), split="val", **loader_kwargs(config))
+    total = count = 0.0
+    for i, b in enumerate(ds):
+        if i == batches:
+            break
+        norm = lambda x: (np.asarray(x, np.float64) - stats.action_mean) / stats.action_std  # noqa: E731
+        keep = ~np.asarray(b["is_pad"], bool)  # [B, H]
+        err = np.abs(norm(b["actions"]) - norm(b["qpos"])[:, None, :]).mean(-1) * keep  # [B, H]
+        total, count = total + err.sum(0), count + keep.sum(0)
+    return total / np.maximum(count, 1)
 
 
 def test_cli_rejects_a_directory_that_is_no_workdir(tmp_path):
