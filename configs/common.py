@@ -41,6 +41,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.view_dim = 64  # d_v; 64 * N_c before the view projection
     c.qpos_token = False  # True: robot state also as one encoder token (a diagnostic; the paper uses the aux map only)
     c.query_pos_every_layer = False  # True: decoder positions in every decoder layer, DETR style (a diagnostic)
+    c.query_residual = True  # False: Z = LayerNorm(CrossAttn(Q, H_t)), no residual from the queries (a diagnostic)
     # World Prior Memory.
     c.use_wpm = True
     c.memory_tokens = 8  # K (paper silent; our choice)

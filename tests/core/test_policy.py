@@ -233,6 +233,7 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
         {"query_pos_every_layer": True},  # decoder positions in every decoder layer (DETR style)
         {"query_pos_every_layer": True, "use_wavelet": False},
         {"query_pos_every_layer": True, "use_se2md": False},
+        {"query_residual": False},  # Z = LayerNorm(CrossAttn(Q, H_t)), no residual from Q
     ],
     ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()),
 )

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wavelet_jax.models.transformer import (
+    CrossAttentionBlock,
     ParallelDecoders,
     TransformerDecoder,
     TransformerEncoder,
@@ -64,6 +65,29 @@ def test_positions_in_every_layer(helpers):
         without = helpers.fast_jit(single.apply)(p_i, s, memory)
         assert not np.allclose(ref, without, atol=1e-3)  # the positions do reach the layers
         np.testing.assert_allclose(run_single(p_i, s, jnp.zeros_like(pos[i])), without, rtol=1e-5, atol=1e-5)
+
+
+def test_cross_attention_block_without_residual(helpers):
+    """``residual=False``: the output holds only what the queries read. With the query projection
+    zeroed (uniform attention) it no longer depends on the queries at all; with the residual it does."""
+    rng = np.random.default_rng(5)
+    d = 16
+    q = jnp.asarray(rng.normal(size=(2, 3, d)), jnp.float32)
+    q2 = jnp.asarray(rng.normal(size=(2, 3, d)), jnp.float32)
+    memory = jnp.asarray(rng.normal(size=(2, 7, d)), jnp.float32)
+    outs = {}
+    for residual in (True, False):
+        block = CrossAttentionBlock(d, 4, dropout=0.0, residual=residual)
+        v = helpers.host_variables(block, q, memory)
+        attn = dict(v["params"]["cross_attn"], query=jax.tree.map(jnp.zeros_like, v["params"]["cross_attn"]["query"]))
+        v = {"params": dict(v["params"], cross_attn=attn)}
+        run = helpers.fast_jit(block.apply)
+        outs[residual] = (run(v, q, memory), run(v, q2, memory))
+    np.testing.assert_allclose(outs[False][0], outs[False][1], rtol=1e-5, atol=1e-5)
+    assert not np.allclose(outs[True][0], outs[True][1], atol=1e-2)
+    # Uniform attention reads the mean of the values, the same for every query: after the
+    # LayerNorm every token of a sample is equal.
+    np.testing.assert_allclose(outs[False][0][:, 0], outs[False][0][:, 2], rtol=1e-5, atol=1e-5)
 
 
 def test_scanned_and_unrolled_stacks_agree(helpers):

@@ -78,6 +78,9 @@ class PolicyConfig(ModelConfigMixin):
     # Diagnostic: the decoders' positions (P_R, or the no_wavelet decoder's) also added to the queries
     # (and self-attention keys) of every decoder layer, DETR's / ACT's placement; the paper adds them once.
     query_pos_every_layer: bool = False
+    # Diagnostic: False forms Z = LayerNorm(CrossAttn(Q, H_t)) without the residual from Q, so the
+    # horizon tokens carry only what they read from H_t (the paper writes Z = CrossAttn(Q, H_t)).
+    query_residual: bool = True
     # World Prior Memory.
     use_wpm: bool = True
     memory_tokens: int = 8  # K
@@ -181,7 +184,8 @@ class WaveletPolicy(nn.Module):
         self.horizon_queries = self.param(
             "horizon_queries", nn.initializers.normal(stddev=1.0), (cfg.horizon, cfg.d_model)
         )
-        self.query_attn = CrossAttentionBlock(cfg.d_model, cfg.num_heads, cfg.dropout, dtype=dt)
+        self.query_attn = CrossAttentionBlock(cfg.d_model, cfg.num_heads, cfg.dropout, dtype=dt,
+                                              residual=cfg.query_residual)
         pos_init = nn.initializers.normal(stddev=0.02)
         if not cfg.use_wavelet:
             self.decoder = TransformerDecoder(cfg.dec_layers, **tf)

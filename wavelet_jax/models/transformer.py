@@ -288,15 +288,20 @@ class ParallelDecoders(nn.Module):
 
 
 class CrossAttentionBlock(nn.Module):
-    """``LayerNorm(q + dropout(CrossAttn(q, memory)))``: queries ``[B, n, d]`` read ``memory [B, N, d]``."""
+    """``LayerNorm(q + dropout(CrossAttn(q, memory)))``: queries ``[B, n, d]`` read ``memory [B, N, d]``.
+
+    ``residual=False``: ``LayerNorm(dropout(CrossAttn(q, memory)))``, so the output holds only what
+    was read from ``memory`` and the queries act through the attention weights alone.
+    """
 
     d_model: int
     num_heads: int
     dropout: float = 0.1
     dtype: Dtype = jnp.float32
+    residual: bool = True
 
     @nn.compact
     def __call__(self, q, memory, deterministic: bool = True):
         a = _attention("cross_attn", self.num_heads, self.d_model, self.dropout, deterministic, self.dtype)(q, memory)
         a = nn.Dropout(self.dropout)(a, deterministic=deterministic)
-        return nn.LayerNorm(dtype=self.dtype, name="norm")(q + a)
+        return nn.LayerNorm(dtype=self.dtype, name="norm")(q + a if self.residual else a)
