@@ -5,7 +5,7 @@
 #
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
-# Steps: latency sim simloops train depthwise record backbones loader eval parity soak (train and eval get 400 s each:
+# Steps: latency sim simloops train depthwise norms record backbones loader eval parity soak (train and eval get 400 s each:
 # on one H100 their 480x640 compiles outlasted 130 s and 170 s). Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
@@ -69,6 +69,14 @@ for s in "${steps[@]}"; do
     depthwise) run_step depthwise 200 python bench/train_throughput.py --image 480x640 --batch 32 \
                  --dtypes bfloat16 --seeds 1 --variant model.depthwise=shift \
                  --out "$RES/train_throughput_${GPU}_depthwise_shift.json" ;;
+    # norms: the one-seed bfloat16 step with one shared background (as the device loader batches a
+    # simulated task), with the trunks' GroupNorm (the from-scratch default) and with frozen BatchNorm
+    # (an affine per channel that XLA folds into the convolutions; what imported ImageNet weights use).
+    norms) for n in group frozen_bn; do
+             run_step "train_bg1_$n" 260 python bench/train_throughput.py --image 480x640 --batch 32 \
+               --dtypes bfloat16 --seeds 1 --seed-dtype bfloat16 --backgrounds 1 --repeats 10 \
+               --variant "model.norm=$n" --out "$RES/train_throughput_${GPU}_bg1_$n.json"
+           done ;;
     record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
               --batch 50 --out "$RES/record_speed_${GPU}_480x640.json" ;;
     backbones) run_step backbones 60 python bench/backbones.py --batch 32 --iters 10 \
