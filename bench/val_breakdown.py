@@ -57,6 +57,9 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
     data_dir = data_dir_of(config)
     horizon, batch_size = int(config.horizon), int(config.batch_size)
 
+    # ALOHA's actions are joint targets laid out as qpos: only then is holding still an action chunk.
+    has_hold = int(config.model.qpos_dim) == int(config.model.action_dim)
+
     @jax.jit
     def errors(variables, batch):
         nb = normalize_batch(stats, batch)
@@ -67,26 +70,22 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
         keep = (~nb["is_pad"].astype(bool)).astype(jnp.float32)[..., None]  # [B, H, 1]
         norm_err = jnp.abs(pred - nb["actions"]) * keep
         raw_err = jnp.abs(stats.unnormalize_actions(pred) - batch["actions"]) * keep
-        if batch["qpos"].shape[-1] == pred.shape[-1]:  # actions are joint targets laid out as qpos
+        hold_err = jnp.zeros_like(norm_err)
+        if has_hold:
             hold = stats.normalize_actions(batch["qpos"].astype(jnp.float32))[:, None, :]  # [B, 1, D]
             hold_err = jnp.abs(hold - nb["actions"]) * keep
-        else:
-            hold_err = jnp.full_like(norm_err, jnp.nan)
         return norm_err.sum(0), raw_err.sum(0), hold_err.sum(0), keep.sum(0)[:, 0]  # [H, D] x 3, [H]
 
     ds = pipeline.make_dataset(data_dir, tuple(config.cameras), horizon, batch_size, split="val",
                                **loader_kwargs(config))
-    norm_sum = raw_sum = hold_sum = count = None
+    norm_sum = raw_sum = hold_sum = count = 0.0
     n_batches, batch_l1 = 0, []
     for vb in tqdm(ds, total=batches or None, desc=f"val {workdir.name}", unit="batch", disable=not progress):
         if batches and n_batches >= batches:
             break
         n, r, h, c = (np.asarray(x, np.float64) for x in errors(variables, vb))
         batch_l1.append(n.sum() / max(c.sum() * n.shape[1], 1))  # the batch's masked L1, as validated
-        if norm_sum is None:
-            norm_sum, raw_sum, hold_sum, count = n, r, h, c
-        else:
-            norm_sum, raw_sum, hold_sum, count = norm_sum + n, raw_sum + r, hold_sum + h, count + c
+        norm_sum, raw_sum, hold_sum, count = norm_sum + n, raw_sum + r, hold_sum + h, count + c
         n_batches += 1
     if not n_batches:
         raise ValueError(f"{data_dir}: the validation split yields no batch of {batch_size}")
@@ -106,7 +105,7 @@ def breakdown(workdir: str | os.PathLike, checkpoint: str = "best", seed: int = 
         "l1_per_step": per_t.tolist(), "valid_per_step": count.astype(int).tolist(), "l1_per_5_steps": bins,
         "l1_per_dim": per_dim.tolist(), "l1_raw_per_dim": per_dim_raw.tolist(), "groups": groups,
         # None where qpos and actions differ in size (holding still is then undefined).
-        "hold_l1_per_step": None if np.isnan(hold_sum).any() else (hold_sum.sum(1) / np.maximum(count, 1) / dims).tolist(),
+        "hold_l1_per_step": (hold_sum.sum(1) / np.maximum(count, 1) / dims).tolist() if has_hold else None,
     }
 
 

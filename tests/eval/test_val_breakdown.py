@@ -47,11 +47,13 @@ def _hold_still_per_step(workdir, batches):
     config, stats = pol.config, pol.stats
     ds = pipeline.make_dataset(data_dir_of(config), tuple(config.cameras), int(config.horizon),
                                int(config.batch_size), split="val", **loader_kwargs(config))
+    def norm(x):  # the action normalisation, written out in float64
+        return (np.asarray(x, np.float64) - stats.action_mean) / stats.action_std
+
     total = count = 0.0
     for i, b in enumerate(ds):
         if i == batches:
             break
-        norm = lambda x: (np.asarray(x, np.float64) - stats.action_mean) / stats.action_std  # noqa: E731
         keep = ~np.asarray(b["is_pad"], bool)  # [B, H]
         err = np.abs(norm(b["actions"]) - norm(b["qpos"])[:, None, :]).mean(-1) * keep  # [B, H]
         total, count = total + err.sum(0), count + keep.sum(0)
