@@ -19,6 +19,9 @@ steps=("$@")
 # SIM_BATCH: env batch sizes of the sim step (default 1024,4096). LATENCY_MODELS: models of the latency step.
 # SIM_PHYSICS: scene.Physics overrides of the sim steps (K=V,...; also names their result files).
 # SIM_TASKS: tasks of the sim steps (default insertion, the costliest on the GPU so far; comma list).
+# SIM_PARTS: parts of the sim steps (comma list of render, physics, combined; default per step).
+# SIM_LINALG=unrolled: MJX's Cholesky factorisations and triangular solves as fusible element-wise code
+# instead of cuSOLVER / cuBLAS calls (WAVELET_JAX_LINALG, envs/small_linalg.py; also names the result files).
 # EVAL_RES: resolutions of the eval step (default 120x160,480x640; also names its result file).
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
@@ -39,9 +42,10 @@ sim_step() {  # name limit parts file-suffix: bench/sim_throughput.py at 120x160
   local task tag
   for task in ${SIM_TASKS//,/ }; do
     tag=$([ "$task" = insertion ] || echo "_$task")  # insertion keeps the historical file names
-    run_step "$1$tag" "$2" python bench/sim_throughput.py --task "$task" --parts "$3" --batch "${SIM_BATCH:-1024,4096}" \
+    run_step "$1$tag${SIM_LINALG:+_$SIM_LINALG}" "$2" env WAVELET_JAX_LINALG="${SIM_LINALG:-}" \
+      python bench/sim_throughput.py --task "$task" --parts "${SIM_PARTS:-$3}" --batch "${SIM_BATCH:-1024,4096}" \
       --res 120x160 --seconds 1.5 --physics "${SIM_PHYSICS:-}" \
-      --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}$tag.json"
+      --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}${SIM_LINALG:+_$SIM_LINALG}$tag.json"
   done
 }
 

@@ -209,6 +209,8 @@ def bench_env(args, results, part: str):
             "timed_calls": n,
             "steps_per_call": steps,
             "physics_overrides": dict(args.physics),
+            # WAVELET_JAX_LINALG: where MJX's small Cholesky / triangular solves run unrolled (envs/small_linalg.py)
+            "linalg": os.environ.get("WAVELET_JAX_LINALG", "") or "library",
         }
         results.append(row)
         tqdm.write(
