@@ -18,8 +18,8 @@ rounding applies on GPUs.
 ``library`` (the default) keeps JAX's own lowerings (on the CPU that is ``envs/cpu_linalg.py``'s
 HLO); ``unrolled`` unrolls on every platform. On the 2-core CPU, unrolling doubles batched MJX
 physics (64 Insertion envs: 67 -> 146 control steps/s) but lengthens each compile of a program that
-steps the env (51 -> 82 s for that one): with it as the default the test suite took 48 minutes there
-instead of about 15. So it is opt-in, for long simulation jobs (``docs/benchmarks.md``).
+steps the env (51 -> 82 s for that one): with it as the default the test suite took 48 minutes there,
+against 24 without it. So it is opt-in, for long simulation jobs (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
