@@ -38,6 +38,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from envs import small_linalg  # noqa: E402
 from envs.render import Renderer, model_geom_rgba  # noqa: E402
 from wavelet_jax.cli import hw_list_type  # noqa: E402
 
@@ -209,8 +210,7 @@ def bench_env(args, results, part: str):
             "timed_calls": n,
             "steps_per_call": steps,
             "physics_overrides": dict(args.physics),
-            # WAVELET_JAX_LINALG: where MJX's small Cholesky / triangular solves run unrolled (envs/small_linalg.py)
-            "linalg": os.environ.get("WAVELET_JAX_LINALG", "") or "library",
+            "linalg": small_linalg.choice_from_env(),  # WAVELET_JAX_LINALG (envs/small_linalg.py)
         }
         results.append(row)
         tqdm.write(

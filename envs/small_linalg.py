@@ -29,9 +29,9 @@ import os
 import jax.numpy as jnp
 
 ENV_VAR = "WAVELET_JAX_LINALG"
-CHOICES = ("library", "unrolled")
-PLATFORMS = {"library": (), "unrolled": ("cpu", "cuda", "rocm")}
-_installed: dict[str, int] = {}  # platform -> max_n
+PLATFORMS = {"library": (), "unrolled": ("cpu", "cuda", "rocm")}  # choice -> platforms unrolled
+CHOICES = tuple(PLATFORMS)
+_installed: list[str] = []  # platforms unrolled so far, in install order
 
 
 def cholesky(a):
@@ -86,7 +86,8 @@ def triangular_solve(a, b, *, left_side=False, lower=False, transpose_a=False, c
 
 def install(platforms: tuple[str, ...] = ("cpu", "cuda", "rocm"), max_n: int = 64) -> tuple[str, ...]:
     """Lower ``cholesky`` and ``triangular_solve`` of matrices with at most ``max_n`` rows to the
-    unrolled code on ``platforms`` (idempotent per platform). Returns the platforms installed."""
+    unrolled code on ``platforms`` (idempotent per platform: a platform already installed keeps its
+    first ``max_n``). Returns the platforms installed."""
     if max_n < 1:
         raise ValueError(f"small_linalg.install: max_n must be >= 1, got {max_n}")
     from jax._src.interpreters import mlir
@@ -110,7 +111,7 @@ def install(platforms: tuple[str, ...] = ("cpu", "cuda", "rocm"), max_n: int = 6
                 return _previous(ctx, *args, **params)
 
             mlir.register_lowering(prim, rule, platform=platform)
-        _installed[platform] = max_n
+        _installed.append(platform)
     return tuple(_installed)
 
 
@@ -128,5 +129,4 @@ def choice_from_env() -> str:
 
 def install_from_env() -> tuple[str, ...]:
     """Install on the platforms that ``WAVELET_JAX_LINALG`` names. Returns the platforms installed."""
-    platforms = PLATFORMS[choice_from_env()]
-    return install(platforms) if platforms else installed()
+    return install(PLATFORMS[choice_from_env()])
