@@ -90,8 +90,9 @@ for s in "${steps[@]}"; do
     eval) run_step eval $([ "$QUICK" = 1 ] && echo 110 || echo 400) python bench/eval_throughput.py \
             --res "${EVAL_RES:-$([ "$QUICK" = 1 ] && echo 120x160 || echo 120x160,480x640)}" \
             --out "$RES/eval_throughput_${GPU}${EVAL_RES:+_$EVAL_RES}.json" ;;
+    # parity: in this process (the ini's two xdist workers replaced: the GPU image may lack pytest-xdist).
     parity) run_step parity 90 env JAX_PLATFORMS=cuda python -m pytest tests/core/test_backbones.py -q -x \
-              -k "torchvision" -p no:cacheprovider ;;
+              -k "torchvision" -p no:cacheprovider -o addopts="-ra --import-mode=importlib" ;;
     soak) run_step soak 170 python bench/soak.py --envs 64 --steps 1000 --chunk 100 --out "$RES/soak_${GPU}.json" ;;
     *) echo "unknown step $s"; exit 2 ;;
   esac
