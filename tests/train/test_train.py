@@ -164,6 +164,19 @@ def test_nan_stops_run_and_keeps_last_checkpoint(data_dir, tmp_path):
     assert all(np.isfinite(x).all() for x in _leaves(pol.variables["params"]))
 
 
+def test_loading_a_policy_prints_no_orbax_read_noise(run_s2, caplog):
+    """Reading a workdir's checkpoints gives none of orbax's warnings that say nothing wrong."""
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        for which in ("best", "latest"):
+            assert load_policy(run_s2[0], which).step > 0
+    from wavelet_jax.train.checkpoint import _READ_NOISE
+
+    noise = [r.getMessage() for r in caplog.records if r.getMessage().startswith(_READ_NOISE)]
+    assert noise == [], noise
+
+
 def test_unreadable_checkpoint_falls_back(run_s2, tmp_path, capsys):
     wd = tmp_path / "damaged"
     shutil.copytree(run_s2[0], wd)

@@ -44,11 +44,36 @@ class CheckpointError(RuntimeError):
     """No usable checkpoint (missing, or every step unreadable)."""
 
 
+# orbax warnings that reading a checkpoint always gives, and that say nothing wrong: an item folder
+# lacks the metadata file that only step folders have, and a read-only manager sets its saving
+# options aside.
+_READ_NOISE = (
+    "Metadata file does not exist",
+    "CheckpointManagerOptions.read_only=True",
+    "Given directory is read only",
+)
+
+
+def _no_read_noise(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith(_READ_NOISE)
+
+
+class _quiet_reads:
+    """Context manager: orbax's read noise (``_READ_NOISE``) dropped from the absl logger."""
+
+    def __enter__(self):
+        logging.getLogger("absl").addFilter(_no_read_noise)
+
+    def __exit__(self, *exc):
+        logging.getLogger("absl").removeFilter(_no_read_noise)
+
+
 def _manager(directory: Path, keep: int, read_only: bool = False) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=keep, create=not read_only, read_only=read_only, enable_async_checkpointing=not read_only
-    )
-    return ocp.CheckpointManager(directory.absolute(), options=options)
+    with _quiet_reads():
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=not read_only, read_only=read_only, enable_async_checkpointing=not read_only
+        )
+        return ocp.CheckpointManager(directory.absolute(), options=options)
 
 
 def latest_manager(workdir: str | os.PathLike, keep: int = 2, read_only: bool = False) -> ocp.CheckpointManager:
@@ -65,7 +90,8 @@ def _local_restore(mngr: ocp.CheckpointManager, step: int, item: str) -> ocp.arg
     Without a target, orbax rebuilds the shardings the checkpoint was saved with, which fails when
     the run trained on another device count (data- or seed-parallel) than the one reading it.
     """
-    md = ocp.StandardCheckpointer().metadata(Path(mngr.directory) / str(step) / item)
+    with _quiet_reads():
+        md = ocp.StandardCheckpointer().metadata(Path(mngr.directory) / str(step) / item)
     tree = getattr(md, "item_metadata", md)
     tree = getattr(tree, "tree", tree)
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
