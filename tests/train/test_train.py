@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import signal
@@ -165,16 +166,14 @@ def test_nan_stops_run_and_keeps_last_checkpoint(data_dir, tmp_path):
 
 
 def test_loading_a_policy_prints_no_orbax_read_noise(run_s2, caplog):
-    """Reading a workdir's checkpoints gives none of orbax's warnings that say nothing wrong."""
-    import logging
-
+    """Reading a workdir's checkpoints gives none of orbax's warnings that say nothing wrong: a
+    missing step metadata file in an item folder, read-only options overridden, a read-only folder."""
+    noise = ("Metadata file does not exist", "CheckpointManagerOptions.read_only=True", "Given directory is read only")
     with caplog.at_level(logging.WARNING):
         for which in ("best", "latest"):
             assert load_policy(run_s2[0], which).step > 0
-    from wavelet_jax.train.checkpoint import _READ_NOISE
-
-    noise = [r.getMessage() for r in caplog.records if r.getMessage().startswith(_READ_NOISE)]
-    assert noise == [], noise
+    heard = [r.getMessage() for r in caplog.records if r.getMessage().startswith(noise)]
+    assert heard == [], heard
 
 
 def test_unreadable_checkpoint_falls_back(run_s2, tmp_path, capsys):

@@ -44,36 +44,26 @@ class CheckpointError(RuntimeError):
     """No usable checkpoint (missing, or every step unreadable)."""
 
 
-# orbax warnings that reading a checkpoint always gives, and that say nothing wrong: an item folder
-# lacks the metadata file that only step folders have, and a read-only manager sets its saving
-# options aside.
-_READ_NOISE = (
-    "Metadata file does not exist",
-    "CheckpointManagerOptions.read_only=True",
-    "Given directory is read only",
-)
+_READ_ONLY_NOTICE = "Given directory is read only"  # orbax warns so for every read-only manager
 
 
-def _no_read_noise(record: logging.LogRecord) -> bool:
-    return not str(record.msg).startswith(_READ_NOISE)
-
-
-class _quiet_reads:
-    """Context manager: orbax's read noise (``_READ_NOISE``) dropped from the absl logger."""
-
-    def __enter__(self):
-        logging.getLogger("absl").addFilter(_no_read_noise)
-
-    def __exit__(self, *exc):
-        logging.getLogger("absl").removeFilter(_no_read_noise)
+def _not_read_only_notice(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith(_READ_ONLY_NOTICE)
 
 
 def _manager(directory: Path, keep: int, read_only: bool = False) -> ocp.CheckpointManager:
-    with _quiet_reads():
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=not read_only, read_only=read_only, enable_async_checkpointing=not read_only
-        )
+    # A read-only manager keeps nothing and saves nothing; saying so up front spares orbax's
+    # warnings that it overrode those options.
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=None if read_only else keep, save_interval_steps=0 if read_only else 1,
+        create=not read_only, read_only=read_only, enable_async_checkpointing=not read_only,
+    )
+    absl_log = logging.getLogger("absl")
+    absl_log.addFilter(_not_read_only_notice)
+    try:
         return ocp.CheckpointManager(directory.absolute(), options=options)
+    finally:
+        absl_log.removeFilter(_not_read_only_notice)
 
 
 def latest_manager(workdir: str | os.PathLike, keep: int = 2, read_only: bool = False) -> ocp.CheckpointManager:
@@ -90,8 +80,9 @@ def _local_restore(mngr: ocp.CheckpointManager, step: int, item: str) -> ocp.arg
     Without a target, orbax rebuilds the shardings the checkpoint was saved with, which fails when
     the run trained on another device count (data- or seed-parallel) than the one reading it.
     """
-    with _quiet_reads():
-        md = ocp.StandardCheckpointer().metadata(Path(mngr.directory) / str(step) / item)
+    # The handler reads the item folder itself (the checkpointer would also look there for the step
+    # folder's metadata file and warn that it is missing).
+    md = ocp.StandardCheckpointHandler().metadata(Path(mngr.directory) / str(step) / item)
     tree = getattr(md, "item_metadata", md)
     tree = getattr(tree, "tree", tree)
     dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
