@@ -22,6 +22,8 @@ steps=("$@")
 # SIM_PARTS: parts of the sim steps (comma list of render, physics, combined; default per step).
 # SIM_LINALG=unrolled: MJX's Cholesky factorisations and triangular solves as fusible element-wise code
 # instead of cuSOLVER / cuBLAS calls (WAVELET_JAX_LINALG, envs/small_linalg.py; also names the result files).
+# SIM_LOOP=fixed|while: MJX's solver loop with a fixed trip count or as MJX's while loop (WAVELET_JAX_SOLVER_LOOP,
+# envs/solver_loop.py; default auto, which is fixed on a GPU; also names the result files).
 # EVAL_RES: resolutions of the eval step (default 120x160,480x640; also names its result file).
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}
@@ -42,10 +44,10 @@ sim_step() {  # name limit parts file-suffix: bench/sim_throughput.py at 120x160
   local task tag
   for task in ${SIM_TASKS//,/ }; do
     tag=$([ "$task" = insertion ] || echo "_$task")  # insertion keeps the historical file names
-    run_step "$1$tag${SIM_LINALG:+_$SIM_LINALG}" "$2" env WAVELET_JAX_LINALG="${SIM_LINALG:-}" \
-      python bench/sim_throughput.py --task "$task" --parts "${SIM_PARTS:-$3}" --batch "${SIM_BATCH:-1024,4096}" \
+    run_step "$1$tag${SIM_LINALG:+_$SIM_LINALG}${SIM_LOOP:+_loop$SIM_LOOP}" "$2" env WAVELET_JAX_LINALG="${SIM_LINALG:-}" \
+      WAVELET_JAX_SOLVER_LOOP="${SIM_LOOP:-}" python bench/sim_throughput.py --task "$task" --parts "${SIM_PARTS:-$3}" --batch "${SIM_BATCH:-1024,4096}" \
       --res 120x160 --seconds 1.5 --physics "${SIM_PHYSICS:-}" \
-      --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}${SIM_LINALG:+_$SIM_LINALG}$tag.json"
+      --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}${SIM_LINALG:+_$SIM_LINALG}${SIM_LOOP:+_loop$SIM_LOOP}$tag.json"
   done
 }
 

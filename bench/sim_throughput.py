@@ -38,7 +38,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from envs import small_linalg  # noqa: E402
+from envs import small_linalg, solver_loop  # noqa: E402
 from envs.render import Renderer, model_geom_rgba  # noqa: E402
 from wavelet_jax.cli import hw_list_type  # noqa: E402
 
@@ -211,6 +211,9 @@ def bench_env(args, results, part: str):
             "steps_per_call": steps,
             "physics_overrides": dict(args.physics),
             "linalg": small_linalg.choice_from_env(),  # WAVELET_JAX_LINALG (envs/small_linalg.py)
+            # WAVELET_JAX_SOLVER_LOOP (envs/solver_loop.py) and whether it meant the fixed-trip loop here
+            "solver_loop": solver_loop.choice_from_env(),
+            "solver_loop_fixed": solver_loop.use_fixed(),
         }
         results.append(row)
         tqdm.write(

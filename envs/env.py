@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import scene
+from envs import scene, solver_loop
 from envs import tasks as tasks_lib
 from envs.tasks import base as task_base
 
@@ -414,7 +414,9 @@ class Env:
         def substep(d, _):
             return mjx.step(self.mjx_model, d), None
 
-        data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
+        # The solver's loop with a fixed trip count on GPUs: envs/solver_loop.py.
+        with solver_loop.loop_context(int(self.mjx_model.opt.iterations)):
+            data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
         return data
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:

@@ -1,0 +1,109 @@
+"""MJX's constraint-solver loop with a fixed trip count, so a GPU never waits on its condition.
+
+MJX's Newton solver (``mujoco.mjx._src.solver.solve``) iterates in a ``jax.lax.while_loop`` that ends
+when ``solver_niter >= opt.iterations`` or the improvement or gradient falls under ``opt.tolerance``.
+XLA runs a while loop whose trip count it cannot prove on a GPU by copying the condition to the host
+after every iteration and blocking the host until the device has finished it: with 10 substeps per
+control step and up to 6 Newton iterations each, that is up to 60 host-device round trips per
+control step, each one draining the stream, so the host cannot queue work ahead of the device. A
+loop of known trip count is queued iteration after iteration with no wait (XLA's ``WhileThunk``
+with a trip count).
+
+``fixed_trip_loop(trips)`` swaps, while MJX's step is traced, the solver module's ``jax`` for a view
+of it whose ``lax.while_loop`` runs exactly ``trips`` iterations: iteration i evaluates the
+condition on the current value and keeps the body's result only where it holds. The solver's
+condition is false from ``opt.iterations`` iterations on, and once false it stays false (the value
+no longer changes), so with ``trips = opt.iterations`` the result is that of the while loop. Under
+``vmap`` (a batch of envs) JAX's own batched while loop already runs the body for every env and
+selects by each env's condition until all are done, so the fixed loop computes the same thing,
+with at most a few more masked iterations (``tests/envs/test_solver_loop.py`` checks that the two
+agree). Single unbatched envs that converge early pay for the extra iterations.
+
+``WAVELET_JAX_SOLVER_LOOP`` chooses: ``auto`` (the default: fixed when tracing for a GPU, the
+while loop on the CPU, where a loop condition costs nothing like a round trip), ``fixed`` or
+``while``. It is read each time an env's step is traced.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import jax
+import jax.numpy as jnp
+from mujoco.mjx._src import solver as _mjx_solver
+
+ENV_VAR = "WAVELET_JAX_SOLVER_LOOP"
+CHOICES = ("auto", "fixed", "while")
+
+
+def choice_from_env() -> str:
+    """``WAVELET_JAX_SOLVER_LOOP`` (unset or empty means ``auto``), checked."""
+    choice = os.environ.get(ENV_VAR, "") or "auto"
+    if choice not in CHOICES:
+        raise ValueError(f"{ENV_VAR}={choice!r} is not one of {CHOICES}")
+    return choice
+
+
+def use_fixed(choice: str | None = None, backend: str | None = None) -> bool:
+    """Whether the solver loop is traced with a fixed trip count for this choice and backend."""
+    choice = choice_from_env() if choice is None else choice
+    if choice not in CHOICES:
+        raise ValueError(f"solver loop {choice!r} is not one of {CHOICES}")
+    if choice == "auto":
+        return (backend or jax.default_backend()) not in ("cpu",)
+    return choice == "fixed"
+
+
+def fixed_trip_while_loop(trips: int):
+    """A ``jax.lax.while_loop`` replacement that runs ``trips`` masked iterations (a ``lax.scan``)."""
+    if int(trips) < 1:
+        raise ValueError(f"fixed_trip_while_loop: trips must be >= 1, got {trips}")
+
+    def while_loop(cond_fun, body_fun, init_val):
+        def one(val, _):
+            go = cond_fun(val)
+            new = body_fun(val)
+            return jax.tree.map(lambda n, o: jnp.where(go, n, o), new, val), None
+
+        return jax.lax.scan(one, init_val, None, length=int(trips))[0]
+
+    return while_loop
+
+
+class _LaxView:
+    def __init__(self, while_loop):
+        self.while_loop = while_loop
+
+    def __getattr__(self, name):
+        return getattr(jax.lax, name)
+
+
+class _JaxView:
+    def __init__(self, while_loop):
+        self.lax = _LaxView(while_loop)
+
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
+
+@contextlib.contextmanager
+def fixed_trip_loop(trips: int):
+    """Within the block, MJX's solver loop (traced there) runs exactly ``trips`` iterations."""
+    if getattr(_mjx_solver, "jax", None) is not jax:
+        raise RuntimeError(
+            "envs.solver_loop: mujoco.mjx._src.solver no longer refers to jax as expected; set "
+            f"{ENV_VAR}=while"
+        )
+    _mjx_solver.jax = _JaxView(fixed_trip_while_loop(trips))
+    try:
+        yield
+    finally:
+        _mjx_solver.jax = jax
+
+
+def loop_context(iterations: int, choice: str | None = None):
+    """The context to trace MJX's step in: a fixed loop of ``iterations`` trips, or nothing."""
+    if use_fixed(choice):
+        return fixed_trip_loop(iterations)
+    return contextlib.nullcontext()
