@@ -23,7 +23,7 @@ steps=("$@")
 # SIM_LINALG=unrolled: MJX's Cholesky factorisations and triangular solves as fusible element-wise code
 # instead of cuSOLVER / cuBLAS calls (WAVELET_JAX_LINALG, envs/small_linalg.py; also names the result files).
 # SIM_LOOP=fixed|while: MJX's solver loop with a fixed trip count or as MJX's while loop (WAVELET_JAX_SOLVER_LOOP,
-# envs/solver_loop.py; default auto, which is fixed on a GPU; also names the result files).
+# envs/solver_loop.py; default while; also names the result files).
 # EVAL_RES: resolutions of the eval step (default 120x160,480x640; also names its result file).
 # QUICK=1: the short versions (about 7 minutes in all with compilation), for a machine lent briefly.
 QUICK=${QUICK:-0}

@@ -414,7 +414,7 @@ class Env:
         def substep(d, _):
             return mjx.step(self.mjx_model, d), None
 
-        # The solver's loop with a fixed trip count on GPUs: envs/solver_loop.py.
+        # WAVELET_JAX_SOLVER_LOOP=fixed gives the solver's loop a fixed trip count: envs/solver_loop.py.
         with solver_loop.loop_context(int(self.mjx_model.opt.iterations)):
             data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
         return data

@@ -1,4 +1,4 @@
-"""MJX's constraint-solver loop with a fixed trip count, so a GPU never waits on its condition.
+"""MJX's constraint-solver loop with a fixed trip count, so a GPU need not wait on its condition.
 
 MJX's Newton solver (``mujoco.mjx._src.solver.solve``) iterates in a ``jax.lax.while_loop`` that ends
 when ``solver_niter >= opt.iterations`` or the improvement or gradient falls under ``opt.tolerance``.
@@ -17,11 +17,15 @@ no longer changes), so with ``trips = opt.iterations`` the result is that of the
 ``vmap`` (a batch of envs) JAX's own batched while loop already runs the body for every env and
 selects by each env's condition until all are done, so the fixed loop computes the same thing,
 with at most a few more masked iterations (``tests/envs/test_solver_loop.py`` checks that the two
-agree). Single unbatched envs that converge early pay for the extra iterations.
+agree). The price is those extra iterations: the while loop stops once every env of the batch has
+converged, often before ``opt.iterations``. On the 2-core CPU (64 Insertion envs, physics only,
+both under the same background load) the fixed loop ran 30.1 control steps/s against 42.7 for the
+while loop (``bench/results/sim_throughput_cpu_loop_{fixed,while}.json``). Whether the saved round
+trips outweigh them on a GPU is to be measured (``bench/gpu_suite.sh``, ``SIM_LOOP``), so the fixed
+loop is opt-in.
 
-``WAVELET_JAX_SOLVER_LOOP`` chooses: ``auto`` (the default: fixed when tracing for a GPU, the
-while loop on the CPU, where a loop condition costs nothing like a round trip), ``fixed`` or
-``while``. It is read each time an env's step is traced.
+``WAVELET_JAX_SOLVER_LOOP`` chooses: ``while`` (the default: MJX's own loop) or ``fixed``. It is
+read each time an env's step is traced.
 """
 
 from __future__ import annotations
@@ -34,24 +38,22 @@ import jax.numpy as jnp
 from mujoco.mjx._src import solver as _mjx_solver
 
 ENV_VAR = "WAVELET_JAX_SOLVER_LOOP"
-CHOICES = ("auto", "fixed", "while")
+CHOICES = ("while", "fixed")
 
 
 def choice_from_env() -> str:
-    """``WAVELET_JAX_SOLVER_LOOP`` (unset or empty means ``auto``), checked."""
-    choice = os.environ.get(ENV_VAR, "") or "auto"
+    """``WAVELET_JAX_SOLVER_LOOP`` (unset or empty means ``while``), checked."""
+    choice = os.environ.get(ENV_VAR, "") or "while"
     if choice not in CHOICES:
         raise ValueError(f"{ENV_VAR}={choice!r} is not one of {CHOICES}")
     return choice
 
 
-def use_fixed(choice: str | None = None, backend: str | None = None) -> bool:
-    """Whether the solver loop is traced with a fixed trip count for this choice and backend."""
+def use_fixed(choice: str | None = None) -> bool:
+    """Whether the solver loop is traced with a fixed trip count (``choice``, else the env var)."""
     choice = choice_from_env() if choice is None else choice
     if choice not in CHOICES:
         raise ValueError(f"solver loop {choice!r} is not one of {CHOICES}")
-    if choice == "auto":
-        return (backend or jax.default_backend()) not in ("cpu",)
     return choice == "fixed"
 
 

@@ -59,13 +59,14 @@ def test_too_few_trips_truncate_so_the_count_matters():
 
 
 def test_choices(monkeypatch):
-    assert solver_loop.use_fixed("auto", "gpu") and not solver_loop.use_fixed("auto", "cpu")
-    assert solver_loop.use_fixed("fixed", "cpu") and not solver_loop.use_fixed("while", "gpu")
+    assert solver_loop.use_fixed("fixed") and not solver_loop.use_fixed("while")
+    with pytest.raises(ValueError, match="'auto' is not one of"):
+        solver_loop.use_fixed("auto")
     monkeypatch.setenv(solver_loop.ENV_VAR, "sometimes")
     with pytest.raises(ValueError, match="WAVELET_JAX_SOLVER_LOOP='sometimes'"):
         solver_loop.choice_from_env()
     monkeypatch.setenv(solver_loop.ENV_VAR, "")
-    assert solver_loop.choice_from_env() == "auto"
+    assert solver_loop.choice_from_env() == "while" and not solver_loop.use_fixed()
 
 
 def test_context_restores_the_solver_module():
