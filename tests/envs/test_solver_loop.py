@@ -92,7 +92,7 @@ _SCENE = """
 """
 
 
-def test_fixed_solver_loop_steps_mjx_as_its_while_loop_does(monkeypatch):
+def test_fixed_solver_loop_steps_mjx_as_its_while_loop_does():
     """MJX's own solver, traced both ways, on a batch of a small scene with contacts: a box and a
     ball dropped onto a plane from different heights and with different spins."""
     model = mujoco.MjModel.from_xml_string(_SCENE)
