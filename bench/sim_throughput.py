@@ -211,9 +211,7 @@ def bench_env(args, results, part: str):
             "steps_per_call": steps,
             "physics_overrides": dict(args.physics),
             "linalg": small_linalg.choice_from_env(),  # WAVELET_JAX_LINALG (envs/small_linalg.py)
-            # WAVELET_JAX_SOLVER_LOOP (envs/solver_loop.py) and whether it meant the fixed-trip loop here
-            "solver_loop": solver_loop.choice_from_env(),
-            "solver_loop_fixed": solver_loop.use_fixed(),
+            "solver_loop": solver_loop.choice_from_env(),  # WAVELET_JAX_SOLVER_LOOP (envs/solver_loop.py)
         }
         results.append(row)
         tqdm.write(

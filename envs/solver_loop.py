@@ -49,14 +49,6 @@ def choice_from_env() -> str:
     return choice
 
 
-def use_fixed(choice: str | None = None) -> bool:
-    """Whether the solver loop is traced with a fixed trip count (``choice``, else the env var)."""
-    choice = choice_from_env() if choice is None else choice
-    if choice not in CHOICES:
-        raise ValueError(f"solver loop {choice!r} is not one of {CHOICES}")
-    return choice == "fixed"
-
-
 def fixed_trip_while_loop(trips: int):
     """A ``jax.lax.while_loop`` replacement that runs ``trips`` masked iterations (a ``lax.scan``)."""
     if int(trips) < 1:
@@ -105,7 +97,9 @@ def fixed_trip_loop(trips: int):
 
 
 def loop_context(iterations: int, choice: str | None = None):
-    """The context to trace MJX's step in: a fixed loop of ``iterations`` trips, or nothing."""
-    if use_fixed(choice):
-        return fixed_trip_loop(iterations)
-    return contextlib.nullcontext()
+    """The context to trace MJX's step in (``choice``, else ``WAVELET_JAX_SOLVER_LOOP``): a fixed
+    loop of ``iterations`` trips, or nothing."""
+    choice = choice_from_env() if choice is None else choice
+    if choice not in CHOICES:
+        raise ValueError(f"solver loop {choice!r} is not one of {CHOICES}")
+    return fixed_trip_loop(iterations) if choice == "fixed" else contextlib.nullcontext()

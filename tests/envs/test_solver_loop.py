@@ -3,6 +3,8 @@ does (a toy loop, then a batch of envs stepped both ways), and the switch's choi
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,14 +61,16 @@ def test_too_few_trips_truncate_so_the_count_matters():
 
 
 def test_choices(monkeypatch):
-    assert solver_loop.use_fixed("fixed") and not solver_loop.use_fixed("while")
-    with pytest.raises(ValueError, match="'auto' is not one of"):
-        solver_loop.use_fixed("auto")
+    assert isinstance(solver_loop.loop_context(6, "while"), contextlib.nullcontext)
+    with pytest.raises(ValueError, match="'sometimes' is not one of"):
+        solver_loop.loop_context(6, "sometimes")
     monkeypatch.setenv(solver_loop.ENV_VAR, "sometimes")
     with pytest.raises(ValueError, match="WAVELET_JAX_SOLVER_LOOP='sometimes'"):
-        solver_loop.choice_from_env()
+        solver_loop.loop_context(6)
     monkeypatch.setenv(solver_loop.ENV_VAR, "")
-    assert solver_loop.choice_from_env() == "while" and not solver_loop.use_fixed()
+    assert solver_loop.choice_from_env() == "while"
+    with solver_loop.loop_context(6, "fixed"):
+        assert mjx_solver.jax is not jax
 
 
 def test_context_restores_the_solver_module():
