@@ -5,7 +5,7 @@
 #
 #   bash bench/gpu_suite.sh [STEP ...]       # default: every step, in the order below
 #
-# Steps: latency sim simloops train depthwise norms record backbones loader eval parity soak (train and eval get 400 s each:
+# Steps: latency sim simloops train depthwise norms profile record backbones loader eval parity soak (train and eval get 400 s each:
 # on one H100 their 480x640 compiles outlasted 130 s and 170 s). Needs OUT (a directory) set; results
 # also land in bench/results/ of the machine's checkout.
 set -uo pipefail
@@ -22,6 +22,7 @@ steps=("$@")
 # SIM_PARTS: parts of the sim steps (comma list of render, physics, combined; default per step).
 # SIM_LINALG=unrolled: MJX's Cholesky factorisations and triangular solves as fusible element-wise code
 # instead of cuSOLVER / cuBLAS calls (WAVELET_JAX_LINALG, envs/small_linalg.py; also names the result files).
+# SIM_PROFILE=N: the sim steps also trace N calls per row and store where their time goes (bench/profile_trace.py).
 # SIM_LOOP=fixed|while: MJX's solver loop with a fixed trip count or as MJX's while loop (WAVELET_JAX_SOLVER_LOOP,
 # envs/solver_loop.py; default while; also names the result files).
 # EVAL_RES: resolutions of the eval step (default 120x160,480x640; also names its result file).
@@ -46,7 +47,7 @@ sim_step() {  # name limit parts file-suffix: bench/sim_throughput.py at 120x160
     tag=$([ "$task" = insertion ] || echo "_$task")  # insertion keeps the historical file names
     run_step "$1$tag${SIM_LINALG:+_$SIM_LINALG}${SIM_LOOP:+_loop$SIM_LOOP}" "$2" env WAVELET_JAX_LINALG="${SIM_LINALG:-}" \
       WAVELET_JAX_SOLVER_LOOP="${SIM_LOOP:-}" python bench/sim_throughput.py --task "$task" --parts "${SIM_PARTS:-$3}" --batch "${SIM_BATCH:-1024,4096}" \
-      --res 120x160 --seconds 1.5 --physics "${SIM_PHYSICS:-}" \
+      --res 120x160 --seconds 1.5 --physics "${SIM_PHYSICS:-}" --profile "${SIM_PROFILE:-0}" \
       --out "$RES/sim_throughput_${GPU}$4${SIM_PHYSICS:+_$SIM_PHYSICS}${SIM_LINALG:+_$SIM_LINALG}${SIM_LOOP:+_loop$SIM_LOOP}$tag.json"
   done
 }
@@ -83,6 +84,11 @@ for s in "${steps[@]}"; do
                --dtypes bfloat16 --seeds 1 --seed-dtype bfloat16 --backgrounds 1 --repeats 10 \
                --variant "model.norm=$n" --out "$RES/train_throughput_${GPU}_bg1_$n.json"
            done ;;
+    # profile: where the one-background bfloat16 train step's time goes (3 traced steps after the timing;
+    # bench/profile_trace.py: per kind of XLA op, per model scope, device busy time against wall time).
+    profile) run_step profile_train 300 python bench/train_throughput.py --image 480x640 --batch 32 \
+               --dtypes bfloat16 --seeds 1 --backgrounds 1 --repeats 5 --profile 3 \
+               --out "$RES/train_profile_${GPU}.json" ;;
     record) run_step record 120 python bench/record_speed.py --task insertion --episodes 50 --image 480x640 \
               --batch 50 --out "$RES/record_speed_${GPU}_480x640.json" ;;
     backbones) run_step backbones 60 python bench/backbones.py --batch 32 --iters 10 \

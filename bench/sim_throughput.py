@@ -10,7 +10,9 @@ The physics and combined parts need envs.make (the envs package); the render par
 scene when it exists, else on a synthetic table scene of random primitives with a similar geom count
 (--scene synthetic).
 
-Writes JSON naming the machine (platform, CPU/GPU model, JAX version and backend).
+Writes JSON naming the machine (platform, CPU/GPU model, JAX version and backend). ``--profile N``
+adds to each row where N traced calls spent their time (bench/profile_trace.py): how busy the device
+was over the calls' wall time, and the heaviest kinds of XLA op.
 
 Examples:
   # this CPU (small batches)
@@ -31,6 +33,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import machine, parse_physics, write_result  # noqa: E402
+from bench.profile_trace import format_summary, profile_calls  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -133,6 +136,14 @@ def scene_states(args, batch: int):
     return m, data, f"synthetic ({m.ngeom} geoms)"
 
 
+def _profile(args, row: dict, fn, fn_args) -> None:
+    """With --profile N: where N more calls of the compiled ``fn`` spend their time, into ``row``."""
+    if args.profile:
+        row["profile"] = profile_calls(lambda: jax.block_until_ready(fn(*fn_args)), args.profile,
+                                       hlo_text=fn.as_text())
+        tqdm.write(format_summary(row["profile"]))
+
+
 def bench_render(args, results):
     for batch in args.batch:
         m, data, desc = scene_states(args, batch)
@@ -161,6 +172,7 @@ def bench_render(args, results):
                 "compile_s": compile_s,
                 "timed_calls": n,
             }
+            _profile(args, row, fn, (data, rgba, hidden))
             results.append(row)
             tqdm.write(
                 f"render  {desc:>24s} B={batch:5d} {h}x{w}: {batch / sec:12.1f} frames/s "
@@ -213,6 +225,7 @@ def bench_env(args, results, part: str):
             "linalg": small_linalg.choice_from_env(),  # WAVELET_JAX_LINALG (envs/small_linalg.py)
             "solver_loop": solver_loop.choice_from_env(),  # WAVELET_JAX_SOLVER_LOOP (envs/solver_loop.py)
         }
+        _profile(args, row, fn, (state, keys))
         results.append(row)
         tqdm.write(
             f"{part:8s} {args.task} B={batch:5d}: {rate:12.1f} control steps/s "
@@ -235,6 +248,9 @@ def main(argv=None):
     p.add_argument("--steps-per-call", type=int, default=10, help="control steps per jitted call (lax.scan)")
     p.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
                    help="scalar scene.Physics fields to override in the physics and combined parts, e.g. iterations=4,ls_iterations=4")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="after timing each row, trace N more calls with the JAX profiler and store where their "
+                        "time goes (per kind of XLA op, per scope, heaviest ops; bench/profile_trace.py)")
     p.add_argument("--max-pixels", type=float, default=3.2e8,
                    help="skip render sizes with batch*H*W above this (device memory)")
     args = p.parse_args(argv)

@@ -2,7 +2,7 @@
 
   python bench/train_throughput.py [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
       [--seeds 1,4,10] [--seed-axis vmap|map] [--backgrounds 0|U] [--repeats 20] [--variant cpu]
-      [--count-only]
+      [--count-only] [--profile N [--profile-dir DIR]]
       [--out bench/results/train_throughput.json]
 
 The batch lives in device memory (as with ``config.data.loader = "device"``), so this measures the
@@ -11,6 +11,7 @@ and, per seed count S, the wall time of one vmapped step of S seeds and its rati
 Each row also carries XLA's floating-point operation count of the lowered step and the rate it
 implies (TFLOP/s), which says how close the step runs to the accelerator's arithmetic peak (not
 for several seeds under ``--seed-axis map``: XLA counts the body of the seed loop once).
+``--profile N`` adds to each row where N traced steps spent their time (``bench/profile_trace.py``).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import machine, seed_stacked_train_setup, time_fn, write_result  # noqa: E402
+from bench.profile_trace import format_summary, profile_calls  # noqa: E402
 from wavelet_jax.cli import hw_type  # noqa: E402
 
 
@@ -60,6 +62,10 @@ def main(argv=None) -> int:
     p.add_argument("--count-only", action="store_true",
                    help="only count the step's floating-point operations (XLA's estimate of the lowered "
                         "program): no compile, no timing; quick on any machine, even at 480x640")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="after timing each row, trace N more steps with the JAX profiler and store where their "
+                        "time goes (per kind of XLA op, per model scope, heaviest ops; bench/profile_trace.py)")
+    p.add_argument("--profile-dir", help="keep the raw traces of --profile here (default: deleted)")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
     if not 0 <= args.backgrounds < args.batch:
@@ -112,8 +118,13 @@ def main(argv=None) -> int:
 
         t = time_fn(run, warmup=2, repeats=args.repeats)
         flops = count(lowered, num_seeds)
-        return dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
-                    flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None)
+        row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
+                   flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None)
+        if args.profile:
+            keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
+            row["profile"] = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
+            tqdm.write(format_summary(row["profile"]))
+        return row
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,

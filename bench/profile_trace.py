@@ -1,0 +1,340 @@
+"""Where a compiled program's time goes: a profiler trace of a few calls, summarised per XLA op, per
+kind of op (convolution, matrix product, element-wise fusion, copy, while loop, ...) and per model
+scope (the Flax module path in each op's metadata), with how much of the calls' wall time the device
+was busy at all (a low fraction means the host, not the device, sets the pace).
+
+    python bench/profile_trace.py TRACE [--hlo compiled.txt] [--calls N] [--wall S] [--out summary.json]
+
+TRACE is a ``*.trace.json.gz`` file or a directory holding one (what ``jax.profiler.trace`` writes;
+the newest is taken). ``--hlo`` is the program's optimised HLO text (``compiled.as_text()``): without
+it ops are grouped by name only. The benchmarks call ``profile_calls`` (their ``--profile N``), which
+traces N calls of a compiled function in-process and returns the same summary.
+
+On a GPU the kernel timeline of each stream is what is summed (the trace's derived "XLA Ops" lines
+repeat the same time and are left out); on a CPU, the XLA ops on the host threads, each counted for
+its own time only (a while loop's event encloses its body's ops).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+_OPCODE = re.compile(r"\s*([A-Za-z][\w\-]*)\(")
+_KIND = re.compile(r"\bkind=(k\w+)")
+_CALLS = re.compile(r"\bcalls=%?([\w.\-]+)")
+_TARGET = re.compile(r'custom_call_target="([^"]+)"')
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+_BACKEND_KIND = re.compile(r'"kind":"([^"]+)"')
+_WRAPPER = re.compile(r"^[\w\-]+\((.*)\)$")
+# Name-stack components that only say how the code is structured (loops, calls, rematerialisation).
+_STRUCTURE = {"while", "body", "cond", "closed_call", "core_call", "scan", "remat", "checkpoint",
+              "rematted_computation", "custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"}
+_BRANCH = re.compile(r"^branch_\d+(_fun)?$")
+
+
+def _split_shape(rest: str) -> str:
+    """``rest`` of an instruction line (after ``=``) without its leading shape, tuple shapes included."""
+    rest = rest.lstrip()
+    if not rest.startswith("("):
+        return rest.split(" ", 1)[1] if " " in rest else ""
+    depth = 0
+    for i, ch in enumerate(rest):
+        depth += ch == "("
+        depth -= ch == ")"
+        if depth == 0:
+            return rest[i + 1:]
+    return ""
+
+
+def parse_hlo(text: str) -> dict:
+    """Instructions of an HLO module's text: ``{name: {opcode, kind, calls, target, backend_kind,
+    op_name, computation}}`` plus ``"__computations__"``: ``{computation: [instruction names]}``."""
+    instructions: dict = {}
+    computations: dict = defaultdict(list)
+    current = None
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("HloModule", "//")):
+            continue
+        if line == "}":
+            current = None
+            continue
+        head = line.split("(", 1)[0]
+        if line.endswith("{") and " = " not in head:  # a computation header: [ENTRY] %name (params) -> shape {
+            current = head.replace("ENTRY", "").strip().lstrip("%").split()[0] if head.strip() else None
+            continue
+        if current is None or " = " not in line:
+            continue
+        left, rest = line.split(" = ", 1)
+        name = left.replace("ROOT", "").strip().lstrip("%")
+        m = _OPCODE.match(_split_shape(rest))
+        if not m or not name:
+            continue
+        info = {"opcode": m.group(1), "computation": current}
+        for key, pattern in (("kind", _KIND), ("calls", _CALLS), ("target", _TARGET), ("op_name", _OP_NAME),
+                             ("backend_kind", _BACKEND_KIND)):
+            found = pattern.search(rest)
+            if found:
+                info[key] = found.group(1)
+        instructions[name] = info
+        computations[current].append(name)
+    instructions["__computations__"] = dict(computations)
+    return instructions
+
+
+def op_category(name: str, hlo: dict | None) -> str:
+    """What kind of work the XLA op ``name`` does, from its HLO: the custom-call target (cuDNN
+    convolution, cuBLAS matrix product, cuSOLVER, ...), a fusion's main work (its convolution or
+    matrix product, else its fusion kind), or the opcode."""
+    info = (hlo or {}).get(name)
+    if info is None:
+        return "memcpy" if name.lower().startswith(("memcpy", "memset")) else "unmapped"
+    opcode = info["opcode"]
+    if opcode == "custom-call":
+        return f"custom-call:{info.get('target', '?')}"
+    if opcode != "fusion":
+        return opcode
+    comps = hlo.get("__computations__", {})
+    seen, stack, inner = set(), [info.get("calls")], set()
+    while stack:  # the opcodes of the fused computation and the computations it calls in turn
+        comp = stack.pop()
+        if comp is None or comp in seen:
+            continue
+        seen.add(comp)
+        for member in comps.get(comp, ()):
+            sub = hlo.get(member, {})
+            inner.add(sub.get("opcode"))
+            if sub.get("opcode") == "custom-call":
+                inner.add(f"custom-call:{sub.get('target', '?')}")
+            stack.append(sub.get("calls"))
+    for main in ("convolution", "dot"):
+        if main in inner:
+            return f"fusion({main})"
+    backend = info.get("backend_kind")
+    if backend and backend != info.get("kind"):
+        return f"fusion:{backend}"
+    return f"fusion:{info.get('kind', '?')}"
+
+
+def scope_of(op_name: str | None, depth: int = 3) -> str:
+    """The model scope of an op from its ``op_name`` metadata, e.g.
+    ``jit(step)/transpose(jvp(WaveletPolicy))/ResNet18_0/Conv_0/conv_general_dilated`` ->
+    ``backward WaveletPolicy/ResNet18_0/Conv_0`` (transformation wrappers, control-flow
+    components such as ``while/body`` and the primitive dropped, ``depth`` path components kept; ``backward`` where the op is part of a transpose)."""
+    if not op_name:
+        return "(no metadata)"
+    op_name = op_name.split(";", 1)[0]  # a fused op may list several names
+    parts = op_name.split("/")
+    if parts and parts[0].startswith(("jit(", "pjit(")):
+        parts = parts[1:]  # the traced program itself
+    backward = "transpose(" in op_name
+    clean = []
+    for part in parts[:-1]:  # the last component is the primitive
+        while True:
+            m = _WRAPPER.match(part)
+            if not m:
+                break
+            part = m.group(1)
+        if part and part not in _STRUCTURE and not _BRANCH.match(part):
+            clean.append(part)
+    key = "/".join(clean[:depth]) or "(top level)"
+    return f"backward {key}" if backward else key
+
+
+def find_trace(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_file():
+        return path
+    found = sorted(path.rglob("*.trace.json.gz"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise FileNotFoundError(f"no *.trace.json.gz under {path}")
+    return found[-1]
+
+
+def _union(intervals) -> float:
+    total, end = 0.0, None
+    start = None
+    for s, e in sorted(intervals):
+        if end is None or s > end:
+            if end is not None:
+                total += end - start
+            start, end = s, e
+        else:
+            end = max(end, e)
+    if end is not None:
+        total += end - start
+    return total
+
+
+def _self_times(events):
+    """(event, self time) per event of one thread: its duration less that of the events nested in it."""
+    order = sorted(events, key=lambda e: (e["ts"], -e["dur"]))
+    child = [0.0] * len(order)
+    stack: list[tuple[float, int]] = []  # (end, index)
+    for i, e in enumerate(order):
+        while stack and stack[-1][0] <= e["ts"]:
+            stack.pop()
+        if stack:
+            parent = stack[-1][1]
+            child[parent] += min(e["dur"], stack[-1][0] - e["ts"])
+        stack.append((e["ts"] + e["dur"], i))
+    return [(e, max(0.0, e["dur"] - c)) for e, c in zip(order, child)]
+
+
+def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float | None = None,
+              calls: int | None = None, top: int = 25, scope_depth: int = 3) -> dict:
+    """The summary of one trace file (see the module docstring); times in seconds, and per call
+    where ``calls`` is given."""
+    path = find_trace(trace)
+    events = json.loads(gzip.open(path).read())["traceEvents"]
+    pname, tname = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            pname[e["pid"]] = e["args"]["name"]
+        elif e.get("ph") == "M" and e.get("name") == "thread_name":
+            tname[(e["pid"], e["tid"])] = e["args"]["name"]
+    spans = [e for e in events if e.get("ph") == "X" and "dur" in e]
+    device_pids = {p for p, n in pname.items() if n.startswith("/device:")}
+    view = "device streams"
+    threads = {k for k in tname if k[0] in device_pids and tname[k].startswith("Stream")}
+    if not threads:
+        threads = {k for k in tname if k[0] in device_pids and tname[k] == "XLA Ops"}
+        view = "device XLA Ops line"
+    if not threads:  # the CPU backend: XLA ops run on host threads
+        view = "host threads"
+        threads = {(e["pid"], e["tid"]) for e in spans if "hlo_op" in (e.get("args") or {})}
+    per_thread = defaultdict(list)
+    for e in spans:
+        key = (e["pid"], e["tid"])
+        if key not in threads or e["name"].startswith("end: "):
+            continue
+        if view == "host threads" and "hlo_op" not in (e.get("args") or {}):
+            continue
+        per_thread[key].append(e)
+    hlo = parse_hlo(hlo_text) if hlo_text else None
+    by_op = defaultdict(lambda: [0.0, 0])
+    intervals = []
+    for evs in per_thread.values():
+        for e, self_us in _self_times(evs):
+            op = (e.get("args") or {}).get("hlo_op") or e["name"]
+            by_op[op][0] += self_us
+            by_op[op][1] += 1
+            intervals.append((e["ts"], e["ts"] + e["dur"]))
+    busy_us = _union(intervals)
+    op_us = sum(t for t, _ in by_op.values())
+    scale = 1e-6 / (calls or 1)  # microseconds -> seconds (per call)
+
+    def rows(groups: dict, label: str) -> list[dict]:
+        out = []
+        for key, (us, n) in sorted(groups.items(), key=lambda kv: -kv[1][0]):
+            out.append({label: key, "s": us * scale, "share": us / op_us if op_us else 0.0, "events": n})
+        return out
+
+    by_cat, by_scope = defaultdict(lambda: [0.0, 0]), defaultdict(lambda: [0.0, 0])
+    top_ops = []
+    for op, (us, n) in sorted(by_op.items(), key=lambda kv: -kv[1][0]):
+        cat = op_category(op, hlo) if hlo else "unmapped"
+        info = (hlo or {}).get(op, {})
+        scope = scope_of(info.get("op_name"), scope_depth) if hlo else "(no HLO given)"
+        for groups, key in ((by_cat, cat), (by_scope, scope)):
+            groups[key][0] += us
+            groups[key][1] += n
+        if len(top_ops) < top:
+            top_ops.append({"op": op, "category": cat, "scope": scope, "s": us * scale,
+                            "share": us / op_us if op_us else 0.0, "events": n})
+    summary = {
+        "trace": str(path),
+        "view": view,
+        "threads": sorted(tname.get(k, str(k)) for k in per_thread),
+        "per_call": calls is not None,
+        "calls": calls,
+        "wall_s": wall_s / (calls or 1) if wall_s is not None else None,
+        "busy_s": busy_us * scale,
+        "op_time_s": op_us * scale,
+        "busy_fraction_of_wall": busy_us * 1e-6 / wall_s if wall_s else None,
+        "events": sum(n for _, n in by_op.values()),
+        "by_category": rows(by_cat, "category"),
+        "by_scope": rows(by_scope, "scope")[:top],
+        "top_ops": top_ops,
+    }
+    return summary
+
+
+def profile_calls(fn, calls: int = 3, *, hlo_text: str | None = None, keep_dir: str | Path | None = None,
+                  top: int = 25) -> dict:
+    """Trace ``calls`` calls of ``fn()`` (which must block until its result is ready; call it once
+    before, so compilation stays out) and summarise them per call. The raw trace is kept under
+    ``keep_dir`` if given, else deleted. A profiler that cannot start (no CUPTI, say) gives
+    ``{"error": ...}`` instead of raising, so a benchmark still writes its timings."""
+    import jax
+
+    tmp = None if keep_dir else tempfile.mkdtemp(prefix="wavelet_jax_trace_")
+    out_dir = Path(keep_dir or tmp)
+    try:
+        with jax.profiler.trace(str(out_dir)):
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            wall = time.perf_counter() - t0
+        summary = summarize(out_dir, hlo_text, wall_s=wall, calls=calls, top=top)
+        if keep_dir:
+            summary["trace_dir"] = str(out_dir)
+        return summary
+    except Exception as exc:  # the profile is an extra; the timings it accompanies still count
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def format_summary(summary: dict, rows: int = 8) -> str:
+    """A few lines for a log: busy fraction, then the heaviest kinds of op."""
+    if "error" in summary:
+        return f"profile: {summary['error']}"
+    unit = "per call" if summary.get("per_call") else "in all"
+    head = f"profile ({summary['view']}, {unit}): device busy {1e3 * summary['busy_s']:.2f} ms"
+    if summary.get("wall_s"):
+        head += f" of {1e3 * summary['wall_s']:.2f} ms wall ({100 * summary['busy_fraction_of_wall']:.0f}%)"
+    lines = [head]
+    for r in summary["by_category"][:rows]:
+        lines.append(f"  {100 * r['share']:5.1f}%  {1e3 * r['s']:9.3f} ms  {r['category']}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("trace", help="a *.trace.json.gz file or a directory holding one")
+    p.add_argument("--hlo", help="the program's optimised HLO text (compiled.as_text()) for op kinds and scopes")
+    p.add_argument("--calls", type=int, help="number of calls traced (times are then per call)")
+    p.add_argument("--wall", type=float, help="wall seconds of the traced calls (for the busy fraction)")
+    p.add_argument("--top", type=int, default=25)
+    p.add_argument("--out", help="JSON file to write (default: print only)")
+    args = p.parse_args(argv)
+    try:
+        hlo_text = Path(args.hlo).read_text() if args.hlo else None
+        summary = summarize(args.trace, hlo_text, wall_s=args.wall, calls=args.calls, top=args.top)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_summary(summary, rows=15))
+    if args.out:
+        from bench.common import write_result
+
+        write_result(args.out, summary)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

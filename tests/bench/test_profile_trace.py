@@ -1,0 +1,226 @@
+"""bench/profile_trace.py: HLO op kinds, model scopes, and trace summaries (GPU layout on a written
+trace, the CPU backend on a real one)."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from bench.profile_trace import format_summary, op_category, parse_hlo, profile_calls, scope_of, summarize
+
+REPO = Path(__file__).resolve().parents[2]
+
+# The shape of a GPU program's optimised HLO: a cuDNN convolution custom call with a tuple shape, a
+# fusion around a matrix product, a loop fusion calling a nested fusion, a while loop.
+GPU_HLO = """HloModule jit_step, is_scheduled=true
+
+%fused_dot (p0: bf16[8,8], p1: bf16[8,8]) -> bf16[8,8] {
+  %p0 = bf16[8,8]{1,0} parameter(0)
+  %p1 = bf16[8,8]{1,0} parameter(1)
+  ROOT %dot.1 = bf16[8,8]{1,0} dot(%p0, %p1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+%inner (p0.1: f32[8]) -> f32[8] {
+  %p0.1 = f32[8]{0} parameter(0)
+  ROOT %exp.1 = f32[8]{0} exponential(%p0.1)
+}
+
+%fused_outer (p0.2: f32[8]) -> f32[8] {
+  %p0.2 = f32[8]{0} parameter(0)
+  ROOT %nested = f32[8]{0} fusion(%p0.2), kind=kLoop, calls=%inner
+}
+
+%conv_comp (p0.3: bf16[1,8,8,4], p1.3: bf16[3,3,4,4]) -> bf16[1,8,8,4] {
+  %p0.3 = bf16[1,8,8,4]{3,2,1,0} parameter(0)
+  %p1.3 = bf16[3,3,4,4]{3,2,1,0} parameter(1)
+  ROOT %convolution.9 = bf16[1,8,8,4]{3,2,1,0} convolution(%p0.3, %p1.3), window={size=3x3 pad=1_1x1_1}, dim_labels=b01f_01io->b01f
+}
+
+ENTRY %main.42 (x: bf16[1,8,8,4], w: bf16[3,3,4,4]) -> f32[8] {
+  %x = bf16[1,8,8,4]{3,2,1,0} parameter(0)
+  %w = bf16[3,3,4,4]{3,2,1,0} parameter(1)
+  %custom-call.3 = (bf16[1,8,8,4]{3,2,1,0}, u8[0]{0}) custom-call(%x, %w), custom_call_target="__cudnn$convForward", metadata={op_name="jit(step)/jvp(WaveletPolicy)/ResNet18_0/Conv_0/conv_general_dilated"}
+  %cudnn_fusion = bf16[1,8,8,4]{3,2,1,0} fusion(%x, %w), kind=kCustom, calls=%conv_comp, backend_config={"fusion_backend_config":{"kind":"__cudnn$fusion"}}
+  %gemm_fusion = bf16[8,8]{1,0} fusion(%x, %w), kind=kCustom, calls=%fused_dot, metadata={op_name="jit(step)/transpose(jvp(WaveletPolicy))/encoder/layer_0/dot_general"}
+  %loop_fusion.2 = f32[8]{0} fusion(%x), kind=kLoop, calls=%fused_outer, metadata={op_name="jit(step)/vmap()/while/body/closed_call/step/forward/solve/while/body/mul"}
+  ROOT %while.5 = f32[8]{0} while(%loop_fusion.2), condition=%cond, body=%body
+}
+"""
+
+
+def test_parse_hlo_reads_opcodes_through_tuple_shapes_and_headers():
+    hlo = parse_hlo(GPU_HLO)
+    assert hlo["custom-call.3"]["opcode"] == "custom-call"
+    assert hlo["custom-call.3"]["target"] == "__cudnn$convForward"
+    assert hlo["custom-call.3"]["computation"] == "main.42"
+    assert hlo["while.5"]["opcode"] == "while"
+    assert hlo["nested"] == {"opcode": "fusion", "computation": "fused_outer", "kind": "kLoop", "calls": "inner"}
+    assert hlo["__computations__"]["fused_dot"] == ["p0", "p1", "dot.1"]
+
+
+@pytest.mark.parametrize("op, category", [
+    ("custom-call.3", "custom-call:__cudnn$convForward"),
+    ("cudnn_fusion", "fusion(convolution)"),  # the fused computation's main work names it
+    ("gemm_fusion", "fusion(dot)"),
+    ("loop_fusion.2", "fusion:kLoop"),  # a nested loop fusion: no convolution or dot inside
+    ("while.5", "while"),
+    ("MemcpyDtoH", "memcpy"),  # stream events with no op of the program
+    ("not-in-the-program", "unmapped"),
+])
+def test_op_category(op, category):
+    assert op_category(op, parse_hlo(GPU_HLO)) == category
+
+
+def test_scope_drops_wrappers_control_flow_and_the_primitive():
+    assert scope_of("jit(step)/jvp(WaveletPolicy)/ResNet18_0/Conv_0/conv_general_dilated") == \
+        "WaveletPolicy/ResNet18_0/Conv_0"
+    assert scope_of("jit(step)/transpose(jvp(WaveletPolicy))/encoder/layer_0/dot_general", depth=2) == \
+        "backward WaveletPolicy/encoder"
+    assert scope_of("jit(f)/vmap()/while/body/closed_call/step/forward/fwd_position/vmap(vmap(jit(cross)))/sub") == \
+        "step/forward/fwd_position"
+    assert scope_of("jit(f)/vmap()/max") == "(top level)"
+    assert scope_of("a/b/x;c/d/y", depth=1) == "a"
+    assert scope_of(None) == "(no metadata)"
+
+
+def _write_trace(path: Path, events: list[dict]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with gzip.open(path, "wt") as f:
+        json.dump({"displayTimeUnit": "ns", "traceEvents": events}, f)
+    return path
+
+
+def _meta(pid, name, tid=None, thread=None):
+    if thread is None:
+        return {"ph": "M", "pid": pid, "name": "process_name", "args": {"name": name}}
+    return {"ph": "M", "pid": pid, "tid": tid, "name": "thread_name", "args": {"name": thread}}
+
+
+def _x(pid, tid, ts, dur, name, op=None):
+    e = {"ph": "X", "pid": pid, "tid": tid, "ts": ts, "dur": dur, "name": name}
+    if op:
+        e["args"] = {"hlo_op": op, "hlo_module": "jit_step"}
+    return e
+
+
+def test_summary_of_a_gpu_trace_counts_stream_kernels_once(tmp_path):
+    # Two streams of one GPU with overlapping kernels, the derived "XLA Ops" line repeating them
+    # (must not count twice), and host events (must not count as device time). Two calls traced.
+    events = [
+        _meta(1, "/device:GPU:0"), _meta(1, None, 7, "Stream #7(Compute)"), _meta(1, None, 8, "Stream #8(MemcpyD2H)"),
+        _meta(1, None, 99, "XLA Ops"), _meta(2, "/host:CPU"), _meta(2, None, 1, "python"),
+        _x(1, 7, 0, 400, "cudnn_kernel_a", "custom-call.3"),
+        _x(1, 7, 500, 300, "gemm_kernel", "gemm_fusion"),
+        _x(1, 8, 700, 200, "MemcpyDtoH"),  # overlaps the gemm by 100
+        _x(1, 7, 1000, 100, "loop_kernel", "loop_fusion.2"),
+        _x(1, 7, 1200, 400, "cudnn_kernel_a", "custom-call.3"),
+        _x(1, 99, 0, 400, "custom-call.3", "custom-call.3"),
+        _x(1, 99, 500, 300, "gemm_fusion", "gemm_fusion"),
+        _x(2, 1, 0, 5000, "PjitFunction(step)"),
+    ]
+    trace = _write_trace(tmp_path / "plugins" / "profile" / "run" / "host.trace.json.gz", events)
+    s = summarize(tmp_path, GPU_HLO, wall_s=5200e-6, calls=2)  # the directory is searched
+    assert s["view"] == "device streams" and s["trace"] == str(trace)
+    assert s["threads"] == ["Stream #7(Compute)", "Stream #8(MemcpyD2H)"]
+    assert s["events"] == 5
+    assert s["op_time_s"] == pytest.approx(1400e-6 / 2)  # per call
+    assert s["busy_s"] == pytest.approx(1300e-6 / 2)  # 0-400, 500-900, 1000-1100, 1200-1600
+    assert s["busy_fraction_of_wall"] == pytest.approx(1300 / 5200)
+    cats = {r["category"]: r for r in s["by_category"]}
+    assert cats["custom-call:__cudnn$convForward"]["s"] == pytest.approx(400e-6)
+    assert cats["custom-call:__cudnn$convForward"]["events"] == 2
+    assert cats["memcpy"]["s"] == pytest.approx(100e-6)
+    assert sum(r["share"] for r in s["by_category"]) == pytest.approx(1.0)
+    assert s["by_category"][0]["category"] == "custom-call:__cudnn$convForward"  # heaviest first
+    scopes = {r["scope"]: r["s"] for r in s["by_scope"]}
+    assert scopes["WaveletPolicy/ResNet18_0/Conv_0"] == pytest.approx(400e-6)
+    assert scopes["backward WaveletPolicy/encoder/layer_0"] == pytest.approx(150e-6)
+    assert scopes["step/forward/solve"] == pytest.approx(50e-6)
+    assert s["top_ops"][0]["op"] == "custom-call.3"
+    text = format_summary(s)
+    assert "busy 0.65 ms of 2.60 ms wall (25%)" in text and "__cudnn$convForward" in text
+
+
+def test_summary_of_host_threads_counts_nested_ops_by_their_own_time(tmp_path):
+    # The CPU backend's view: a while loop's event encloses its body's ops on the same thread.
+    events = [
+        _meta(5, "/host:CPU"), _meta(5, None, 1, "python"), _meta(5, None, 2, "tf_XLAPjRtCpuClient/1"),
+        _x(5, 1, 0, 2000, "PjitFunction(f)"),
+        _x(5, 2, 100, 1000, "while.1", "while.1"),
+        _x(5, 2, 200, 300, "dot_fusion", "dot_fusion"),
+        _x(5, 2, 600, 300, "dot_fusion", "dot_fusion"),
+        _x(5, 2, 900, 1, "end: dot_fusion"),  # the executor's end markers are no ops
+        _x(5, 2, 1200, 100, "copy.1", "copy.1"),
+    ]
+    _write_trace(tmp_path / "t.trace.json.gz", events)
+    s = summarize(tmp_path / "t.trace.json.gz", wall_s=2000e-6)
+    assert s["view"] == "host threads" and s["threads"] == ["tf_XLAPjRtCpuClient/1"]
+    ops = {r["op"]: r for r in s["top_ops"]}
+    assert ops["while.1"]["s"] == pytest.approx(400e-6)  # 1000 less its two 300 us body ops
+    assert ops["dot_fusion"]["s"] == pytest.approx(600e-6) and ops["dot_fusion"]["events"] == 2
+    assert s["op_time_s"] == pytest.approx(1100e-6)
+    assert s["busy_s"] == pytest.approx(1100e-6)
+    assert s["by_category"][0]["category"] == "unmapped"  # no HLO given
+
+
+def test_profile_calls_on_the_cpu_backend(tmp_path):
+    def g(x):
+        y = jax.lax.while_loop(lambda c: c[1] < 3, lambda c: (jnp.sin(c[0] @ c[0]), c[1] + 1), (x, 0))[0]
+        return jnp.tanh(y).sum()
+
+    x = jnp.ones((128, 128))
+    compiled = jax.jit(g).lower(x).compile()
+    run = lambda: jax.block_until_ready(compiled(x))  # noqa: E731
+    run()
+    s = profile_calls(run, 2, hlo_text=compiled.as_text(), keep_dir=tmp_path / "trace")
+    assert "error" not in s, s
+    assert s["calls"] == 2 and s["view"] == "host threads" and s["trace_dir"] == str(tmp_path / "trace")
+    assert s["events"] >= 2 * 3  # at least the three matrix products of each call
+    assert 0 < s["busy_s"] <= s["wall_s"]
+    cats = {r["category"] for r in s["by_category"]}
+    assert cats & {"dot", "fusion(dot)", "custom-call:__onednn$matmul"}, cats
+    assert "unmapped" not in cats  # every traced op is found in the program's HLO
+
+
+def test_profile_calls_reports_a_failure_instead_of_raising():
+    def boom():
+        raise RuntimeError("no such device")
+
+    s = profile_calls(boom, 1)
+    assert s == {"error": "RuntimeError: no such device"}
+    assert format_summary(s) == "profile: RuntimeError: no such device"
+
+
+def test_cli_summarises_a_trace_and_names_a_missing_one(tmp_path):
+    events = [_meta(1, "/device:GPU:0"), _meta(1, None, 7, "Stream #7(Compute)"),
+              _x(1, 7, 0, 400, "k", "custom-call.3")]
+    _write_trace(tmp_path / "a.trace.json.gz", events)
+    (tmp_path / "p.hlo").write_text(GPU_HLO)
+    out = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, "bench/profile_trace.py", str(tmp_path), "--hlo", str(tmp_path / "p.hlo"),
+                        "--calls", "1", "--out", str(out)], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["by_category"][0]["category"] == "custom-call:__cudnn$convForward"
+    r = subprocess.run([sys.executable, "bench/profile_trace.py", str(tmp_path / "none")], cwd=REPO,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and f"no *.trace.json.gz under {tmp_path / 'none'}" in r.stderr
+
+
+def test_sim_throughput_profile_option(tmp_path):
+    out = tmp_path / "sim.json"
+    r = subprocess.run([sys.executable, "bench/sim_throughput.py", "--parts", "render", "--scene", "synthetic",
+                        "--batch", "1", "--res", "16x16", "--seconds", "0.1", "--profile", "1", "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    row = json.loads(out.read_text())["results"][0]
+    assert "error" not in row["profile"], row["profile"]
+    assert row["profile"]["calls"] == 1 and row["profile"]["events"] > 0
+    assert "profile (host threads, per call)" in r.stdout + r.stderr
