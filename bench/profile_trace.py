@@ -128,6 +128,21 @@ def op_category(name: str, hlo: dict | None) -> str:
     return f"fusion:{info.get('kind', '?')}"
 
 
+def op_name_of(name: str, hlo: dict) -> str | None:
+    """The ``op_name`` metadata of op ``name``; for a fusion or call that has none of its own (XLA
+    drops it on many ops it creates), that of the last instruction with one in the computation it
+    calls (its root first), so the time still lands in a model scope."""
+    info = hlo.get(name, {})
+    if info.get("op_name") or not info.get("calls"):
+        return info.get("op_name")
+    comps = hlo.get("__computations__", {})
+    for member in reversed(comps.get(info["calls"], ())):
+        found = op_name_of(member, hlo) if member != name else None
+        if found:
+            return found
+    return None
+
+
 def scope_of(op_name: str | None, depth: int = 3) -> str:
     """The model scope of an op from its ``op_name`` metadata, e.g.
     ``jit(step)/transpose(jvp(WaveletPolicy))/ResNet18_0/Conv_0/conv_general_dilated`` ->
@@ -246,8 +261,7 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
     top_ops = []
     for op, (us, n) in sorted(by_op.items(), key=lambda kv: -kv[1][0]):
         cat = op_category(op, hlo) if hlo else "unmapped"
-        info = (hlo or {}).get(op, {})
-        scope = scope_of(info.get("op_name"), scope_depth) if hlo else "(no HLO given)"
+        scope = scope_of(op_name_of(op, hlo), scope_depth) if hlo else "(no HLO given)"
         for groups, key in ((by_cat, cat), (by_scope, scope)):
             groups[key][0] += us
             groups[key][1] += n

@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from bench.profile_trace import format_summary, op_category, parse_hlo, profile_calls, scope_of, summarize
+from bench.profile_trace import (format_summary, op_category, op_name_of, parse_hlo, profile_calls, scope_of,
+                                 summarize)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -41,7 +42,7 @@ GPU_HLO = """HloModule jit_step, is_scheduled=true
 %conv_comp (p0.3: bf16[1,8,8,4], p1.3: bf16[3,3,4,4]) -> bf16[1,8,8,4] {
   %p0.3 = bf16[1,8,8,4]{3,2,1,0} parameter(0)
   %p1.3 = bf16[3,3,4,4]{3,2,1,0} parameter(1)
-  ROOT %convolution.9 = bf16[1,8,8,4]{3,2,1,0} convolution(%p0.3, %p1.3), window={size=3x3 pad=1_1x1_1}, dim_labels=b01f_01io->b01f
+  ROOT %convolution.9 = bf16[1,8,8,4]{3,2,1,0} convolution(%p0.3, %p1.3), window={size=3x3 pad=1_1x1_1}, dim_labels=b01f_01io->b01f, metadata={op_name="jit(step)/jvp(WaveletPolicy)/ResNet18_0/layer1/conv_general_dilated"}
 }
 
 ENTRY %main.42 (x: bf16[1,8,8,4], w: bf16[3,3,4,4]) -> f32[8] {
@@ -77,6 +78,14 @@ def test_parse_hlo_reads_opcodes_through_tuple_shapes_and_headers():
 ])
 def test_op_category(op, category):
     assert op_category(op, parse_hlo(GPU_HLO)) == category
+
+
+def test_op_name_falls_back_to_the_called_computation():
+    hlo = parse_hlo(GPU_HLO)
+    assert op_name_of("gemm_fusion", hlo).endswith("/encoder/layer_0/dot_general")  # its own
+    # No metadata of its own: its fused computation's root (the convolution) names it.
+    assert op_name_of("cudnn_fusion", hlo) == "jit(step)/jvp(WaveletPolicy)/ResNet18_0/layer1/conv_general_dilated"
+    assert op_name_of("while.5", hlo) is None and op_name_of("absent", hlo) is None
 
 
 def test_scope_drops_wrappers_control_flow_and_the_primitive():
