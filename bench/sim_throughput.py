@@ -254,6 +254,8 @@ def main(argv=None):
     p.add_argument("--max-pixels", type=float, default=3.2e8,
                    help="skip render sizes with batch*H*W above this (device memory)")
     args = p.parse_args(argv)
+    if args.profile < 0:
+        p.error(f"--profile must be a number of calls >= 0, got {args.profile}")
     args.batch = [int(b) for b in args.batch.split(",")]
     parts = args.parts.split(",")
     unknown = set(parts) - {"render", "physics", "combined"}

@@ -68,6 +68,10 @@ def main(argv=None) -> int:
     p.add_argument("--profile-dir", help="keep the raw traces of --profile here (default: deleted)")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
+    if args.profile < 0:
+        p.error(f"--profile must be a number of steps >= 0, got {args.profile}")
+    if args.profile_dir and not args.profile:
+        p.error("--profile-dir keeps the traces of --profile N: give --profile too")
     if not 0 <= args.backgrounds < args.batch:
         p.error(f"--backgrounds must be 0 (one per sample) or 1..{args.batch - 1}, got {args.backgrounds}")
 

@@ -233,3 +233,13 @@ def test_sim_throughput_profile_option(tmp_path):
     assert "error" not in row["profile"], row["profile"]
     assert row["profile"]["calls"] == 1 and row["profile"]["events"] > 0
     assert "profile (host threads, per call)" in r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("script, extra, message", [
+    ("bench/sim_throughput.py", ["--out", "x.json"], "--profile must be a number of calls >= 0, got -1"),
+    ("bench/train_throughput.py", [], "--profile must be a number of steps >= 0, got -1"),
+])
+def test_a_negative_profile_count_is_refused(script, extra, message):
+    r = subprocess.run([sys.executable, script, "--profile", "-1", *extra], cwd=REPO, capture_output=True, text=True,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == 2 and message in r.stderr
