@@ -268,11 +268,10 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
         if len(top_ops) < top:
             top_ops.append({"op": op, "category": cat, "scope": scope, "s": us * scale,
                             "share": us / op_us if op_us else 0.0, "events": n})
-    summary = {
+    return {
         "trace": str(path),
         "view": view,
         "threads": sorted(tname.get(k, str(k)) for k in per_thread),
-        "per_call": calls is not None,
         "calls": calls,
         "wall_s": wall_s / (calls or 1) if wall_s is not None else None,
         "busy_s": busy_us * scale,
@@ -283,7 +282,6 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
         "by_scope": rows(by_scope, "scope")[:top],
         "top_ops": top_ops,
     }
-    return summary
 
 
 def profile_calls(fn, calls: int = 3, *, hlo_text: str | None = None, keep_dir: str | Path | None = None,
@@ -317,8 +315,8 @@ def format_summary(summary: dict, rows: int = 8) -> str:
     """A few lines for a log: busy fraction, then the heaviest kinds of op."""
     if "error" in summary:
         return f"profile: {summary['error']}"
-    unit = "per call" if summary.get("per_call") else "in all"
-    head = f"profile ({summary['view']}, {unit}): device busy {1e3 * summary['busy_s']:.2f} ms"
+    unit = "per call" if summary.get("calls") else "in all"
+    head = f"profile ({summary['view']}, {unit}): busy {1e3 * summary['busy_s']:.2f} ms"
     if summary.get("wall_s"):
         head += f" of {1e3 * summary['wall_s']:.2f} ms wall ({100 * summary['busy_fraction_of_wall']:.0f}%)"
     lines = [head]
