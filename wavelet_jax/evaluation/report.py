@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -111,10 +112,15 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, stage_curve: np.nda
     # H.264 wants even sizes.
     h, w = tiles.shape[1] - tiles.shape[1] % 2, tiles.shape[2] - tiles.shape[2] % 2
     tiles = tiles[:, :h, :w]
-    with imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1) as writer:
-        for t in range(T):
-            reached = [n for n, r in zip(stage_names, stage_curve[t]) if r]
-            writer.append_data(_overlay(np.ascontiguousarray(tiles[t]), f"t={t}  " + (" > ".join(reached) or "-")))
+    with warnings.catch_warnings():
+        # The writer starts ffmpeg through subprocess (with os.setpgrp as preexec_fn, which makes it
+        # a plain fork), and JAX warns on every fork of its process. The child only calls setpgrp
+        # and execs ffmpeg; it runs no JAX code, so the deadlock the warning speaks of cannot happen.
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        with imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1) as writer:
+            for t in range(T):
+                reached = [n for n, r in zip(stage_names, stage_curve[t]) if r]
+                writer.append_data(_overlay(np.ascontiguousarray(tiles[t]), f"t={t}  " + (" > ".join(reached) or "-")))
     return T
 
 
