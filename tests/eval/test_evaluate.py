@@ -63,9 +63,12 @@ def test_evaluate_workdir_end_to_end(smoke_workdir, tmp_path):
 
     import imageio.v3 as iio
 
+    from wavelet_jax.evaluation.report import ffmpeg_fork_allowed
+
     assert len(saved["videos"]) == 2
     for v in saved["videos"]:
-        frames = iio.imread(v["path"], index=None)  # decodes the whole MP4
+        with ffmpeg_fork_allowed():  # the decoder is an ffmpeg child too
+            frames = iio.imread(v["path"], index=None)  # decodes the whole MP4
         assert frames.shape == (EPISODE_LENGTH, 64, 64, 3), frames.shape
         assert v["frames"] == EPISODE_LENGTH
         assert frames.std() > 1.0  # a scene, not a blank picture

@@ -7,6 +7,7 @@ seeds pooled.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["wilson_interval", "stage_table", "table_markdown", "sweep_markdown", "write_video", "bar_chart"]
+__all__ = ["wilson_interval", "stage_table", "table_markdown", "sweep_markdown", "write_video", "ffmpeg_fork_allowed", "bar_chart"]
 
 Z95 = 1.959963984540054
 
@@ -102,6 +103,20 @@ def _overlay(frame: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(img)
 
 
+@contextlib.contextmanager
+def ffmpeg_fork_allowed():
+    """Within: no JAX fork warning for the ffmpeg child that imageio starts (to write or read MP4).
+
+    imageio-ffmpeg starts ffmpeg through subprocess with ``os.setpgrp`` as ``preexec_fn``, which
+    makes it a plain fork, and JAX warns on every fork of its process. The child only calls setpgrp
+    and execs ffmpeg; it runs no JAX code, so the deadlock the warning speaks of cannot happen.
+    Other warnings, and forks after the block, are left alone.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        yield
+
+
 def write_video(path: str | os.PathLike, frames: np.ndarray, stage_curve: np.ndarray, stage_names: Sequence[str], fps: int) -> int:
     """Writes one episode to MP4: ``frames`` uint8 [T, C, H, W, 3] (cameras side by side),
     ``stage_curve`` bool [T, 3] (cumulative stages), overlaid as text. Returns the frame count."""
@@ -112,15 +127,10 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, stage_curve: np.nda
     # H.264 wants even sizes.
     h, w = tiles.shape[1] - tiles.shape[1] % 2, tiles.shape[2] - tiles.shape[2] % 2
     tiles = tiles[:, :h, :w]
-    with warnings.catch_warnings():
-        # The writer starts ffmpeg through subprocess (with os.setpgrp as preexec_fn, which makes it
-        # a plain fork), and JAX warns on every fork of its process. The child only calls setpgrp
-        # and execs ffmpeg; it runs no JAX code, so the deadlock the warning speaks of cannot happen.
-        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
-        with imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1) as writer:
-            for t in range(T):
-                reached = [n for n, r in zip(stage_names, stage_curve[t]) if r]
-                writer.append_data(_overlay(np.ascontiguousarray(tiles[t]), f"t={t}  " + (" > ".join(reached) or "-")))
+    with ffmpeg_fork_allowed(), imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1) as writer:
+        for t in range(T):
+            reached = [n for n, r in zip(stage_names, stage_curve[t]) if r]
+            writer.append_data(_overlay(np.ascontiguousarray(tiles[t]), f"t={t}  " + (" > ".join(reached) or "-")))
     return T
 
 
