@@ -70,12 +70,13 @@ def test_run_outputs_and_resume(run_s2, data_dir):
 def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axis):
     # Each seed's data stream, init and dropout keys depend on its own seed alone. With
     # seed_axis="map" every seed runs the single-seed program: bit-identical. Vmapped seeds batch
-    # the convolutions (grouped) and matmuls, whose float32 rounding differs at ~1e-7: every
-    # step's loss agrees to 1e-6 (relative; measured <= 1.2e-7). With AdamW's default eps = 1e-8 a
-    # parameter whose gradient is itself rounding noise gets a step of up to lr in a direction the
-    # noise picks (measured: 9e-5 apart after 4 steps at lr 3e-4); eps = 1e-6, as in the
-    # data-parallel test, keeps the comparison about the arithmetic of the seed axis.
-    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-6})
+    # the convolutions (grouped) and matmuls, whose float32 rounding differs: the first step's
+    # loss, from identical parameters, is ~3e-7 apart (relative). AdamW turns a gradient that is
+    # itself rounding noise into a step of up to lr in a direction the noise picks, so with a
+    # small eps the seeds drift apart (measured at eps 1e-6: losses 1.3e-6 apart by step 4,
+    # parameters 2e-5). eps = 1e-4, as in the data-parallel test, keeps the comparison about the
+    # arithmetic of the seed axis (measured: losses <= 3.3e-7 apart, parameters <= 1.4e-6).
+    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-4})
     train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "both")
     both = final_params(tmp_path / "both")
     both_losses = _train_losses(tmp_path / "both")
@@ -92,7 +93,7 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
             if seed_axis == "map":
                 np.testing.assert_array_equal(a, b)
             else:
-                np.testing.assert_allclose(a, b, rtol=0, atol=5e-5)
+                np.testing.assert_allclose(a, b, rtol=0, atol=5e-6)
         if seed_axis == "map":
             assert got == want
         else:
