@@ -74,9 +74,9 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
     # loss, from identical parameters, is ~3e-7 apart (relative). AdamW turns a gradient that is
     # itself rounding noise into a step of up to lr in a direction the noise picks, so with a
     # small eps the seeds drift apart (measured at eps 1e-6: losses 1.3e-6 apart by step 4,
-    # parameters 2e-5). eps = 1e-4, as in the data-parallel test, keeps the comparison about the
-    # arithmetic of the seed axis (measured: losses <= 3.3e-7 apart, parameters <= 1.4e-6).
-    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-4})
+    # parameters 2e-5; at 1e-4: parameters 1.4e-6). eps = 1e-3 keeps the comparison about the
+    # arithmetic of the seed axis (measured: parameters <= 2.5e-7 apart, losses <= 6e-7).
+    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-3})
     train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "both")
     both = final_params(tmp_path / "both")
     both_losses = _train_losses(tmp_path / "both")
@@ -93,11 +93,11 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
             if seed_axis == "map":
                 np.testing.assert_array_equal(a, b)
             else:
-                np.testing.assert_allclose(a, b, rtol=0, atol=5e-6)
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
         if seed_axis == "map":
             assert got == want
         else:
-            np.testing.assert_allclose(got, want, rtol=1e-6, atol=0)
+            np.testing.assert_allclose(got, want, rtol=2e-6, atol=0)  # rounding alone is ~3e-7 at step 1
 
 
 def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_path):
