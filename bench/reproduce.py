@@ -145,6 +145,7 @@ def main(argv=None) -> int:
     p.add_argument("--record-batch", type=int, default=50, help="episodes simulated at once while recording")
     p.add_argument("--eval-episodes", type=int, default=100, help="test episodes per seed")
     p.add_argument("--eval-batch", type=int, default=100, help="test episodes simulated at once")
+    p.add_argument("--video", type=int, default=2, help="test episodes of the first seed written to MP4 (0: none)")
     p.add_argument("--checkpoint", default="best", help="checkpoint evaluated: best | latest | STEP")
     p.add_argument("--loader", choices=("device", "grain"), default="device")
     p.add_argument("--max-train-seconds", type=float, default=0.0,
@@ -159,6 +160,8 @@ def main(argv=None) -> int:
         import jax
 
         args.dtype = "bfloat16" if jax.default_backend() == "gpu" else "float32"
+    if args.video < 0:
+        p.error(f"--video must be >= 0, got {args.video}")
     for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -209,7 +212,7 @@ def main(argv=None) -> int:
             times[f"train_{method}"] = times.get(f"train_{method}", 0.0) + time.time() - t0
             t0 = time.time()
             ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
-                                  batch_size=min(args.eval_batch, args.eval_episodes), video=2)
+                                  batch_size=min(args.eval_batch, args.eval_episodes), video=args.video)
             times[f"eval_{method}"] = time.time() - t0
             results["tasks"][task][method] = {
                 "seeds": int(c.num_seeds), "steps": summary["steps"], "target_steps": int(c.num_steps),

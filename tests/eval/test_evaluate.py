@@ -325,3 +325,25 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
         reproduce.main(["--smoke", "--set", "dtype=bfloat16", "--out", str(tmp_path / "never")])
     assert "no field 'dtype'" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_missing_video_encoder_keeps_the_table(tmp_path, monkeypatch):
+    # A machine without an H.264 encoder: eval.json and eval.md are written, the videos are skipped
+    # with a warning and the reason, and no half-written MP4 is left behind.
+    from wavelet_jax.evaluation import evaluate as ev
+    from wavelet_jax.evaluation import report
+
+    def no_encoder(path, *a, **k):
+        Path(path).write_bytes(b"partial")
+        raise ImportError("imageio-ffmpeg is not installed")
+
+    monkeypatch.setattr(report, "write_video", no_encoder)
+    table = report.stage_table([np.array([[True, False, False], [True, True, True]])], ["A", "B", "C"])
+    frames = np.zeros((3, 2, 1, 8, 8, 3), np.uint8)
+    curves = np.zeros((3, 2, 3), bool)
+    with pytest.warns(UserWarning, match="videos not written"):
+        res = ev._write_outputs(tmp_path / "out", "t", table, {}, frames, curves, ["A", "B", "C"])
+    assert res["videos"] == [] and "imageio-ffmpeg" in res["video_error"]
+    saved = json.loads((tmp_path / "out" / "eval.json").read_text())
+    assert saved["table"] == json.loads(json.dumps(table)) and "video_error" in saved
+    assert not list((tmp_path / "out" / "videos").glob("*.mp4"))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import glob
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -132,7 +133,14 @@ def _write_outputs(out: Path, title: str, table: dict, extra: dict, frames=None,
         vdir.mkdir(exist_ok=True)
         for i in range(frames.shape[1]):
             path = vdir / f"episode_{i}.mp4"
-            n = report.write_video(path, frames[:, i], curves[:, i], stage_names, fps)
+            try:
+                n = report.write_video(path, frames[:, i], curves[:, i], stage_names, fps)
+            except (ImportError, RuntimeError, OSError) as e:
+                # No H.264 encoder here (imageio-ffmpeg missing, say): the table is kept, the videos skipped.
+                path.unlink(missing_ok=True)
+                result["video_error"] = f"{type(e).__name__}: {e}"
+                warnings.warn(f"videos not written to {vdir}: {result['video_error']}", stacklevel=2)
+                break
             videos.append({"path": str(path), "frames": n})
         result["videos"] = videos
         report.write_json(out / "eval.json", result)
