@@ -32,6 +32,10 @@ def _train_losses(workdir):
     return {r["step"]: r["loss"] for r in _metrics(workdir) if r["split"] == "train"}
 
 
+def _val_losses(workdir):
+    return {r["step"]: r["l1"] for r in _metrics(workdir) if r["split"] == "val"}
+
+
 def _leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
@@ -55,6 +59,12 @@ def test_run_outputs_and_resume(run_s2, data_dir):
     assert len(train_rows[0]["loss"]) == 2  # one value per seed
     assert any(r["split"] == "val" for r in rows)
     assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
+    # Where the time went: the parts lie inside the wall time, the first step and validation inside the loop.
+    t = summary["timing_s"]
+    assert set(t) == {"data_s", "setup_s", "first_step_s", "first_validation_s", "validation_s", "loop_s"}
+    assert all(v >= 0 for v in t.values())
+    assert t["data_s"] + t["setup_s"] + t["loop_s"] <= summary["wall_time_s"] + 1e-6
+    assert t["first_step_s"] + t["validation_s"] <= t["loop_s"] and t["first_validation_s"] <= t["validation_s"]
     # Running again resumes instead of starting over: nothing left to do, parameters unchanged.
     before = _leaves(final_params(wd))
     # summary.json's parameter count is one seed's (the stored parameters carry a seed axis of 2).
@@ -76,11 +86,13 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
     # small eps the seeds drift apart (measured at eps 1e-6: losses 1.3e-6 apart by step 4,
     # parameters 2e-5; at 1e-4: parameters 1.4e-6). eps = 1e-3 keeps the comparison about the
     # arithmetic of the seed axis (measured: parameters <= 2.5e-7 apart, losses <= 6e-7).
-    cfg = dict(num_steps=4, val_every=0, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-3})
+    # Validation follows the seed axis too (at steps 2 and 4).
+    cfg = dict(num_steps=4, val_every=2, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-3})
     train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "both")
     both = final_params(tmp_path / "both")
     both_losses = _train_losses(tmp_path / "both")
-    assert sorted(both_losses) == [1, 2, 3, 4]
+    both_val = _val_losses(tmp_path / "both")
+    assert sorted(both_losses) == [1, 2, 3, 4] and sorted(both_val) == [2, 4]
     for i, seed in enumerate((0, 1)):
         wd = tmp_path / f"seed{seed}"
         train_and_evaluate(tiny_config(data_dir, seed=seed, num_seeds=1, **cfg), wd)
@@ -94,10 +106,14 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
                 np.testing.assert_array_equal(a, b)
             else:
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+        single_val = _val_losses(wd)
+        got_val = [both_val[s][i] for s in (2, 4)]
+        want_val = [single_val[s][0] for s in (2, 4)]
         if seed_axis == "map":
-            assert got == want
+            assert got == want and got_val == want_val
         else:
             np.testing.assert_allclose(got, want, rtol=2e-6, atol=0)  # rounding alone is ~3e-7 at step 1
+            np.testing.assert_allclose(got_val, want_val, rtol=2e-6, atol=0)
 
 
 def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_path):
@@ -248,9 +264,14 @@ def test_device_loader_passes_a_shared_background_once(tmp_path, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-def test_seed_sharding_on_two_fake_devices(data_dir, tmp_path):
-    cfg = tiny_config(data_dir, num_steps=4, val_every=0, checkpoint_every=4, num_seeds=2, sharding="seeds")
+@pytest.mark.parametrize("seed_axis", ["vmap", "map"])
+def test_seed_sharding_on_two_fake_devices(data_dir, tmp_path, seed_axis):
+    # One seed per device, in the train step and in validation (shard_map over the seed axis).
+    cfg = tiny_config(data_dir, num_steps=4, val_every=2, checkpoint_every=4, num_seeds=2, sharding="seeds",
+                      seed_axis=seed_axis)
     wd = tmp_path / "seeds"
     r = run_train_subprocess(cfg, wd, env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert r.returncode == 0, r.stderr[-3000:]
     assert len(jax.tree.leaves(final_params(wd))[0]) == 2
+    val = _val_losses(wd)
+    assert sorted(val) == [2, 4] and all(len(v) == 2 and np.all(np.isfinite(v)) for v in val.values())

@@ -35,7 +35,7 @@ from wavelet_jax.train import finetune
 from wavelet_jax.train.config import ConfigError, check_config, config_fingerprint
 from wavelet_jax.train.metrics import MetricsWriter
 from wavelet_jax.train.policies import build_policy, zeros_batch
-from wavelet_jax.train.sharding import make_layout, over_seeds
+from wavelet_jax.train.sharding import make_layout, over_seeds, over_seeds_eval
 from wavelet_jax.train.state import (
     create_train_state,
     make_eval_step,
@@ -197,6 +197,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     # ---- data --------------------------------------------------------------------------------
     data_dir = ensure_dataset(config)
+    # Where a command's time goes (summary.json "timing_s"): data (recorded here if missing),
+    # setup (model, optimizer, initial or restored state, data to the device), the first step
+    # (its compile included), validation, and the step loop in all.
+    timing = {"data_s": time.time() - t_start}
     train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
     stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
     _write_config(workdir, config, stats, seeds)
@@ -280,7 +284,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     else:
         train_step = jax.jit(seeds_step, in_shardings=(state_sharding, layout.batch),
                              out_shardings=(state_sharding, None), donate_argnums=0)
-    eval_step = jax.jit(jax.vmap(make_eval_step(pdef, stats), in_axes=(0, None)))
+    eval_step = jax.jit(over_seeds_eval(make_eval_step(pdef, stats), layout, config.get("seed_axis", "vmap")))
     best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
 
     writer = MetricsWriter(workdir, start_step)
@@ -304,6 +308,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     def validate(step):
         nonlocal state
+        t_val = time.time()
         val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
         l1_sum = np.zeros(S)
         count = np.zeros(S)
@@ -329,6 +334,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 meta=ocp.args.JsonSave(meta({"best_step": _host(state.best_step).tolist(),
                                              "best_val": _host(state.best_val).tolist()})),
             ), force=True)
+        timing.setdefault("first_validation_s", time.time() - t_val)
+        timing["validation_s"] = timing.get("validation_s", 0.0) + time.time() - t_val
         return val
 
     pending: list[tuple[int, Any]] = []
@@ -365,6 +372,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # as at a boundary (validate, checkpoint) and the next command resumes it.
     time_limit = float(config.get("max_train_seconds", 0) or 0)
     t_loop = time.time()
+    timing["setup_s"] = t_loop - t_start - timing["data_s"]
     stopped_early = False
     try:
         while step < num_steps:
@@ -373,6 +381,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             else:
                 state, m = train_step(state, layout.put_batch(next(data_iter)))
             step += 1
+            if step == start_step + 1:
+                jax.block_until_ready(m)
+                timing["first_step_s"] = time.time() - t_loop
+                if jax.process_index() == 0:
+                    tqdm.write(f"first step (compile included): {timing['first_step_s']:.1f} s")
             pending.append((step, m))
             pbar.update(1)
             stopped_early = time_limit > 0 and step < num_steps and time.time() - t_loop >= time_limit
@@ -404,6 +417,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         if not stopped_early:
             ft.finish(step, state, writer, stats)
     finally:
+        timing["loop_s"] = time.time() - t_loop
         pbar.close()
         mngr.wait_until_finished()
         best_mngr.wait_until_finished()
@@ -419,6 +433,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         "best_val_l1": _host(state.best_val).tolist(),
         "best_step": _host(state.best_step).tolist(),
         "wall_time_s": time.time() - t_start,
+        "timing_s": timing,
         "complete": step >= num_steps,
     }
     if jax.process_index() == 0:
