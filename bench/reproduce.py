@@ -1,8 +1,13 @@
 """From nothing to the paper's simulation table: record, train seed-parallel, evaluate, tabulate.
 
-    # one GPU, Wavelet Policy and ACT on the same demonstrations (bfloat16, seeds one after another)
-    python bench/reproduce.py --tasks transfer_cube --methods wavelet,act --seeds 3 \\
-        --image 120x160 --steps 8000 --max-train-seconds 125 --out runs/reproduce
+    # one GPU, Wavelet Policy and ACT on the same demonstrations (bfloat16, seeds one after another),
+    # one method per 10-minute command: on one H200 compiling one method took 6 to 7 minutes at
+    # 120x160 (docs/results.md); the same command again resumes, and reuses the compiled programs
+    # where JAX_COMPILATION_CACHE_DIR is set
+    python bench/reproduce.py --tasks transfer_cube --methods wavelet --seeds 3 \\
+        --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
+    python bench/reproduce.py --tasks transfer_cube --methods act --seeds 3 \\
+        --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python bench/reproduce.py --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
 
@@ -124,6 +129,23 @@ def markdown(results: dict) -> str:
     for task, phases in results["wall_time_s"].items():
         for phase, s in phases.items():
             lines.append(f"| {task} | {phase} | {s:.0f} |")
+    rows = []
+    for task, per_method in results["tasks"].items():
+        for method, r in per_method.items():
+            t = r.get("train_timing_s") if isinstance(r, dict) else None
+            if not t:
+                continue
+            first = t.get("first_step_s", 0.0)
+            val = t.get("validation_s", 0.0)
+            rest = max(t.get("loop_s", 0.0) - first - val, 0.0)
+            ev = r.get("eval_seed_wall_time_s") or []
+            rows.append(f"| {task} | {method} | {t.get('setup_s', 0.0):.0f} | {first:.0f} | {val:.0f} | {rest:.0f} | "
+                        f"{ev[0] if ev else 0.0:.0f} | {sum(ev[1:]):.0f} |")
+    if rows:
+        lines += ["", "Where the training and evaluation time went (s; the last command's run, compiles included "
+                  "where named):", "",
+                  "| task | method | train setup | first step (compile) | validation | other steps | "
+                  "eval, first seed (compile) | eval, other seeds |", "|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"
 
 
@@ -151,11 +173,17 @@ def main(argv=None) -> int:
     p.add_argument("--max-train-seconds", type=float, default=0.0,
                    help="wall-clock budget of each training run in this command (0 = none); the same "
                         "command again resumes the runs from their checkpoints")
+    p.add_argument("--autotune-level", type=int, choices=range(5), default=None, metavar="0-4",
+                   help="XLA's GPU autotuning (XLA_FLAGS --xla_gpu_autotune_level; 0: none, cuDNN's and "
+                        "XLA's heuristics pick the kernels; default: XLA's own, 4). On one H200 the 3-seed "
+                        "train step at 120x160 took 212 s to compile at XLA's default (docs/results.md)")
     p.add_argument("--smoke", action="store_true", help="tiny models and short episodes (a CPU check)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="further config overrides for every run, e.g. --set optim.lr=3e-4")
     p.add_argument("--out", default="runs/reproduce", help="root of data, workdirs and the tables")
     args = p.parse_args(argv)
+    if args.autotune_level is not None:  # before the first use of a device, which reads XLA_FLAGS
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_autotune_level={args.autotune_level}".strip()
     if args.dtype == "auto":
         import jax
 
@@ -218,6 +246,7 @@ def main(argv=None) -> int:
                 "seeds": int(c.num_seeds), "steps": summary["steps"], "target_steps": int(c.num_steps),
                 "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],
                 "checkpoint_step": ev.get("step"), "stages": ev["table"]["stages"],
+                "train_timing_s": summary.get("timing_s"), "eval_seed_wall_time_s": ev.get("seed_wall_time_s"),
                 "workdir": str(wd),
             }
             _write(out, results)

@@ -40,6 +40,7 @@ def test_evaluate_workdir_end_to_end(smoke_workdir, tmp_path):
     assert saved["task"] == "transfer_cube" and saved["method"] == "wavelet"
     assert saved["episodes"] == 8 and saved["seeds"] == [0] and saved["step"] == 4
     assert saved["checkpoint"] == "latest"
+    assert len(saved["seed_wall_time_s"]) == 1 and 0 < saved["seed_wall_time_s"][0] <= saved["wall_time_s"]
     assert saved["execution"]["mode"] == "ensemble" and saved["execution"]["k"] == pytest.approx(0.01)
     table = saved["table"]
     assert table["num_seeds"] == 1 and table["episodes_per_seed"] == [8]

@@ -216,8 +216,11 @@ def evaluate_workdir(
     eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
     per_seed, frames, curves, t0 = [], None, None, time.time()
     bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
+    seed_wall = []
     for i, seed in enumerate(pol.seeds):
+        t_seed = time.time()
         res = run_episodes(rollout, pol.seed_variables(i), episodes, bs, eval_seed, progress=bar)
+        seed_wall.append(time.time() - t_seed)  # the first seed's includes compiling the rollout
         per_seed.append(res["stages"])
         if i == 0 and video:
             frames = res.get("frames")
@@ -230,7 +233,7 @@ def evaluate_workdir(
         "checkpoint": pol.source, "step": pol.step, "episodes": episodes, "eval_seed": eval_seed,
         "execution": run_exec.__dict__, "table_color": table_color or config.env.get("table_color", "default"),
         "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
-        "device": jax.devices()[0].device_kind,
+        "seed_wall_time_s": seed_wall, "device": jax.devices()[0].device_kind,
     }
     if out is None:
         out = workdir / "eval" / (pol.source if override is None else f"{pol.source}_{execution_tag(override)}")
