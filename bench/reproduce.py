@@ -140,12 +140,14 @@ def markdown(results: dict) -> str:
             rest = max(t.get("loop_s", 0.0) - first - val, 0.0)
             ev = r.get("eval_seed_wall_time_s") or []
             rows.append(f"| {task} | {method} | {t.get('setup_s', 0.0):.0f} | {first:.0f} | {val:.0f} | {rest:.0f} | "
+                        f"{t.get('finish_s', 0.0):.0f} | "
                         f"{ev[0] if ev else 0.0:.0f} | {sum(ev[1:]):.0f} |")
     if rows:
         lines += ["", "Where the training and evaluation time went (s; the last command's run, compiles included "
                   "where named):", "",
-                  "| task | method | train setup | first step (compile) | validation | other steps | "
-                  "eval, first seed (compile) | eval, other seeds |", "|---|---|---|---|---|---|---|---|", *rows]
+                  "| task | method | train setup | first step (compile) | validation | other steps and checkpoints | "
+                  "final checkpoint writes | eval, first seed (compile) | eval, other seeds |",
+                  "|---|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"
 
 

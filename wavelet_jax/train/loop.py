@@ -199,7 +199,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     data_dir = ensure_dataset(config)
     # Where a command's time goes (summary.json "timing_s"): data (recorded here if missing),
     # setup (model, optimizer, initial or restored state, data to the device), the first step
-    # (its compile included), validation, and the step loop in all.
+    # (its compile included), validation, the step loop in all, and finishing (checkpoint writes).
     timing = {"data_s": time.time() - t_start}
     train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
     stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
@@ -425,6 +425,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         if data_iter is not None and hasattr(data_iter, "close"):
             data_iter.close()
 
+    timing["finish_s"] = time.time() - t_loop - timing["loop_s"]  # the last checkpoints written
     summary = {
         "workdir": str(workdir),
         "params": num_params,
