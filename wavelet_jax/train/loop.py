@@ -334,8 +334,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 meta=ocp.args.JsonSave(meta({"best_step": _host(state.best_step).tolist(),
                                              "best_val": _host(state.best_val).tolist()})),
             ), force=True)
-        timing.setdefault("first_validation_s", time.time() - t_val)
-        timing["validation_s"] = timing.get("validation_s", 0.0) + time.time() - t_val
+        dt = time.time() - t_val
+        timing.setdefault("first_validation_s", dt)
+        timing["validation_s"] = timing.get("validation_s", 0.0) + dt
         return val
 
     pending: list[tuple[int, Any]] = []

@@ -96,28 +96,20 @@ def over_seeds(step, layout: Layout, seed_axis: str = "vmap"):
         raise ValueError(f"seed_axis must be 'vmap' or 'map', got {seed_axis!r}")
     if layout.mode == "seeds" and layout.num_devices > 1:
         seeds_step = jax.shard_map(seeds_step, mesh=layout.mesh, in_specs=(P("data"), P("data")),
-                                   out_specs=(P("data"), P("data")), check_vma=False)
+                                   out_specs=P("data"), check_vma=False)
     return seeds_step
 
 
 def over_seeds_eval(step, layout: Layout, seed_axis: str = "vmap"):
-    """``step(state, batch)`` of one seed -> the step over the seed axis of ``state`` alone, the
-    ``batch`` shared by every seed (validation). ``seed_axis`` as in ``over_seeds``: with ``"map"``
-    each seed's validation runs the single-seed program (no grouped convolutions to compile, and the
-    losses match a single-seed run bit for bit)."""
-    if seed_axis == "map":
-        def seeds_step(state, batch):
-            # The batch goes in as a per-seed copy, as the train step's batches do: with one batch
-            # shared by the loop's iterations, XLA compiled the step differently and the losses came
-            # out ~4e-8 (relative) apart from a single-seed run's (tests/train/test_train.py).
-            n = jax.tree.leaves(state)[0].shape[0]
-            copies = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), batch)
-            return jax.lax.map(lambda sb: step(*sb), (state, copies))
-    elif seed_axis == "vmap":
-        seeds_step = jax.vmap(step, in_axes=(0, None))
-    else:
-        raise ValueError(f"seed_axis must be 'vmap' or 'map', got {seed_axis!r}")
-    if layout.mode == "seeds" and layout.num_devices > 1:
-        seeds_step = jax.shard_map(seeds_step, mesh=layout.mesh, in_specs=(P("data"), P()),
-                                   out_specs=P("data"), check_vma=False)
-    return seeds_step
+    """``step(state, batch)`` of one seed -> the step over the seed axis of ``state``, with one
+    ``batch`` for every seed (validation): each seed gets its own copy, so this is ``over_seeds``
+    on a per-seed batch. With ``"map"`` each seed's validation runs the single-seed program and
+    matches a single-seed run bit for bit (with one batch shared by the loop's iterations XLA
+    compiled the step differently: losses ~4e-8 apart, relative; tests/train/test_train.py)."""
+    seeds_step = over_seeds(step, layout, seed_axis)
+
+    def run(state, batch):
+        n = jax.tree.leaves(state)[0].shape[0]
+        return seeds_step(state, jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), batch))
+
+    return run
