@@ -8,6 +8,10 @@
         --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
     python bench/reproduce.py --tasks transfer_cube --methods act --seeds 3 \\
         --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
+    # or both tasks and both methods at once, four processes on one GPU: their compiles (host work,
+    # minutes each) overlap one another and the others' training
+    python bench/reproduce.py --tasks transfer_cube,insertion --methods wavelet,act --jobs 4 --seeds 3 \\
+        --image 120x160 --steps 10000 --max-train-seconds 950 --record-batch 100 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python bench/reproduce.py --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
 
@@ -125,6 +129,13 @@ def markdown(results: dict) -> str:
                     f"| {task} | {method} | {r['seeds']} | {r['steps']} | {name} | "
                     f"{st['mean']:.1f} +- {st['std']:.1f} | {p} |"
                 )
+    cmds = results.get("commands") or []
+    if cmds:
+        lines += ["", "Commands run on this directory (with --jobs > 1 the phases of different runs overlap, "
+                  "so the command's wall time is less than the sum of its phases):", "",
+                  "| started | jobs | tasks | methods | max train s | wall s |", "|---|---|---|---|---|---|"]
+        lines += [f"| {c['started']} | {c['jobs']} | {','.join(c['tasks'])} | {','.join(c['methods'])} | "
+                  f"{c['max_train_seconds']:g} | {c['wall_s']:.0f} |" for c in cmds]
     lines += ["", "Wall time per phase (s):", "", "| task | phase | seconds |", "|---|---|---|"]
     for task, phases in results["wall_time_s"].items():
         for phase, s in phases.items():
@@ -151,7 +162,150 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def record_task(task: str, c0, args) -> dict:
+    """Records (or completes) the demonstrations of ``task`` shared by every method."""
+    from envs.record import record_dataset
+
+    t0 = time.time()
+    rec = record_dataset(
+        task=task, out=c0.data.dir, episodes=int(c0.data.episodes), seed=int(c0.data.get("seed", 0)),
+        image_size=tuple(c0.image_size), cameras=tuple(c0.cameras), batch_size=args.record_batch, resume=True,
+    )
+    return {"task": task, "record_s": time.time() - t0, "success_rate": rec.get("success_rate")}
+
+
+def run_method(task: str, method: str, c, args) -> dict:
+    """Trains (or resumes) all seeds of one (task, method) and evaluates each seed."""
+    from wavelet_jax.evaluation.evaluate import evaluate_workdir
+    from wavelet_jax.train import train_and_evaluate
+
+    wd = Path(args.out) / "runs" / f"{task}_{method}"
+    t0 = time.time()
+    summary = train_and_evaluate(c, wd)
+    train_s = time.time() - t0
+    t0 = time.time()
+    ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
+                          batch_size=min(args.eval_batch, args.eval_episodes), video=args.video)
+    entry = {
+        "seeds": int(c.num_seeds), "steps": summary["steps"], "target_steps": int(c.num_steps),
+        "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],
+        "checkpoint_step": ev.get("step"), "stages": ev["table"]["stages"],
+        "train_timing_s": summary.get("timing_s"), "eval_seed_wall_time_s": ev.get("seed_wall_time_s"),
+        "workdir": str(wd),
+    }
+    return {"task": task, "method": method, "entry": entry, "train_s": train_s, "eval_s": time.time() - t0}
+
+
+def _merge(results: dict, part: dict) -> None:
+    """Adds one finished phase (a recording or a method's run) to the results."""
+    task = part["task"]
+    times = results["wall_time_s"].setdefault(task, {})
+    results["tasks"].setdefault(task, {})
+    if "method" not in part:
+        times["record"] = times.get("record", 0.0) + part["record_s"]
+        results["scripted_success_rate"][task] = part["success_rate"]
+        return
+    m = part["method"]
+    times[f"train_{m}"] = times.get(f"train_{m}", 0.0) + part["train_s"]
+    times[f"eval_{m}"] = part["eval_s"]  # an evaluation is redone, not continued
+    results["tasks"][task][m] = part["entry"]
+
+
+def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> list[str]:
+    """Runs ``specs`` (one phase each) as at most ``jobs`` concurrent child processes of this script;
+    calls ``on_done(part)`` as each succeeds and returns the names of those that failed. Each child
+    logs to ``<out>/logs/<name>.log`` and writes its result to ``<out>/parts/<name>.json``.
+    ``launch(spec, log_file) -> Popen`` starts one child (a test hook; default: this script)."""
+    import subprocess
+
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    (out / "parts").mkdir(parents=True, exist_ok=True)
+
+    def start(spec):
+        part = out / "parts" / f"{spec['name']}.json"
+        part.unlink(missing_ok=True)
+        spec_file = out / "parts" / f"{spec['name']}.spec.json"
+        spec_file.write_text(json.dumps({**spec, "part": str(part)}))
+        log = open(out / "logs" / f"{spec['name']}.log", "a")
+        log.write(f"\n==== {time.strftime('%Y-%m-%d %H:%M:%S')} {spec['name']}\n")
+        log.flush()
+        if launch is not None:
+            proc = launch(spec_file, log)
+        else:
+            proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--child", str(spec_file)],
+                                    stdout=log, stderr=subprocess.STDOUT, env=_child_env(jobs))
+        return proc, log, part, time.time()
+
+    queue, running, failed = list(specs), {}, []
+    try:
+        while queue or running:
+            while queue and len(running) < jobs:
+                spec = queue.pop(0)
+                running[spec["name"]] = start(spec)
+                print(f"[{time.strftime('%H:%M:%S')}] started {spec['name']} "
+                      f"(log: {out / 'logs' / (spec['name'] + '.log')})", flush=True)
+            time.sleep(0.2)
+            for name, (proc, log, part, t0) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                log.close()
+                del running[name]
+                dt = time.time() - t0
+                if rc == 0 and part.exists():
+                    print(f"[{time.strftime('%H:%M:%S')}] {name} finished in {dt:.0f} s", flush=True)
+                    on_done(json.loads(part.read_text()))
+                else:
+                    failed.append(name)
+                    tail = (out / "logs" / f"{name}.log").read_text().splitlines()[-15:]
+                    print(f"[{time.strftime('%H:%M:%S')}] {name} FAILED (exit code {rc}) after {dt:.0f} s; "
+                          f"the end of its log:\n" + "\n".join("    " + t for t in tail), flush=True)
+    finally:
+        for proc, log, _, _ in running.values():  # stopped (a signal, an error here): end the children too
+            proc.terminate()
+        for proc, log, _, _ in running.values():
+            try:
+                proc.wait(timeout=30)
+            except Exception:
+                proc.kill()
+            log.close()
+    return failed
+
+
+def _child_env(jobs: int) -> dict:
+    """A child's environment: its share of each accelerator's memory, unless the caller set one."""
+    env = dict(os.environ)
+    env.pop("XLA_PYTHON_CLIENT_PREALLOCATE", None)  # set for this (parent) process only
+    env.update(_USER_MEMORY_ENV)
+    if not any(k in _USER_MEMORY_ENV for k in ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE")):
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / max(jobs, 1):.3f}"
+    env.setdefault("TQDM_MININTERVAL", "10")  # the logs are files: fewer progress-bar lines
+    return env
+
+
+_USER_MEMORY_ENV: dict = {}
+
+
+def _child(spec_file: str) -> int:
+    """One phase of a ``--jobs`` run, in its own process: writes its result to the spec's part file."""
+    spec = json.loads(Path(spec_file).read_text())
+    args = argparse.Namespace(**spec["args"])
+    args.image = tuple(args.image) if args.image is not None else None
+    task = spec["task"]
+    if spec["phase"] == "record":
+        part = record_task(task, run_config(task, args.methods[0], args), args)
+    else:
+        part = run_method(task, spec["method"], run_config(task, spec["method"], args), args)
+    from wavelet_jax.evaluation.report import write_json
+
+    write_json(spec["part"], part)
+    return 0
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--child"] and len(argv) == 2:
+        return _child(argv[1])
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", type=_list(TASKS), default=["transfer_cube", "insertion"])
     p.add_argument("--methods", type=_list(METHODS), default=list(METHODS))
@@ -173,8 +327,14 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default="best", help="checkpoint evaluated: best | latest | STEP")
     p.add_argument("--loader", choices=("device", "grain"), default="device")
     p.add_argument("--max-train-seconds", type=float, default=0.0,
-                   help="wall-clock budget of each training run in this command (0 = none); the same "
-                        "command again resumes the runs from their checkpoints")
+                   help="wall-clock budget of each training run in this command, from its first step "
+                        "(0 = none); the same command again resumes the runs from their checkpoints")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="run up to N (task, method) runs at once, each in its own process on the same "
+                        "device(s) with 0.9/N of each accelerator's memory (unless XLA_PYTHON_CLIENT_* is "
+                        "set): compiling is host work, so concurrent runs overlap their compiles and keep "
+                        "the accelerator busy. The demonstrations are recorded first, one process per "
+                        "task; each process logs to <out>/logs/. 1: everything in this process, in order")
     p.add_argument("--autotune-level", type=int, choices=range(5), default=None, metavar="0-4",
                    help="XLA's GPU autotuning (XLA_FLAGS --xla_gpu_autotune_level; 0: none, cuDNN's and "
                         "XLA's heuristics pick the kernels; default: XLA's own, 4). On one H200 the 3-seed "
@@ -184,23 +344,25 @@ def main(argv=None) -> int:
                    help="further config overrides for every run, e.g. --set optim.lr=3e-4")
     p.add_argument("--out", default="runs/reproduce", help="root of data, workdirs and the tables")
     args = p.parse_args(argv)
-    if args.autotune_level is not None:  # before the first use of a device, which reads XLA_FLAGS
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_autotune_level={args.autotune_level}".strip()
-    if args.dtype == "auto":
-        import jax
-
-        args.dtype = "bfloat16" if jax.default_backend() == "gpu" else "float32"
     if args.video < 0:
         p.error(f"--video must be >= 0, got {args.video}")
-    for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch"):
+    for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")
+    if args.autotune_level is not None:  # before the first use of a device, which reads XLA_FLAGS
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_autotune_level={args.autotune_level}".strip()
+    if args.jobs > 1:
+        # The children share the accelerators: this process takes no memory ahead (it only names
+        # the machine), and each child gets its share (_child_env).
+        _USER_MEMORY_ENV.update({k: v for k, v in os.environ.items() if k.startswith("XLA_PYTHON_CLIENT_")})
+        os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+    if args.dtype == "auto":
+        import jax
 
-    from envs.record import record_dataset
-    from wavelet_jax.evaluation.evaluate import evaluate_workdir
-    from wavelet_jax.train import train_and_evaluate
+        args.dtype = "bfloat16" if jax.default_backend() == "gpu" else "float32"
+
     from wavelet_jax.train.config import check_config
 
     out = Path(args.out)
@@ -221,38 +383,39 @@ def main(argv=None) -> int:
         "tasks": previous.get("tasks", {}),
         "wall_time_s": previous.get("wall_time_s", {}),
         "scripted_success_rate": previous.get("scripted_success_rate", {}),
+        # One row per command of this output directory: its settings' gist and its wall time.
+        "commands": previous.get("commands", []),
     }
-    for task in args.tasks:
-        times = results["wall_time_s"].setdefault(task, {})
-        c0 = configs[(task, args.methods[0])]
-        t0 = time.time()
-        rec = record_dataset(
-            task=task, out=c0.data.dir, episodes=int(c0.data.episodes), seed=int(c0.data.get("seed", 0)),
-            image_size=tuple(c0.image_size), cameras=tuple(c0.cameras), batch_size=args.record_batch, resume=True,
-        )
-        times["record"] = times.get("record", 0.0) + time.time() - t0
-        results["tasks"].setdefault(task, {})
-        results["scripted_success_rate"][task] = rec.get("success_rate")
+    t_command = time.time()
+    command = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "jobs": args.jobs, "tasks": args.tasks,
+               "methods": args.methods, "max_train_seconds": args.max_train_seconds, "wall_s": 0.0}
+    results["commands"].append(command)
+
+    def done(part):
+        _merge(results, part)
+        command["wall_s"] = time.time() - t_command
         _write(out, results)
-        for method in args.methods:
-            c = configs[(task, method)]
-            wd = out / "runs" / f"{task}_{method}"
-            t0 = time.time()
-            summary = train_and_evaluate(c, wd)
-            times[f"train_{method}"] = times.get(f"train_{method}", 0.0) + time.time() - t0
-            t0 = time.time()
-            ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
-                                  batch_size=min(args.eval_batch, args.eval_episodes), video=args.video)
-            times[f"eval_{method}"] = time.time() - t0
-            results["tasks"][task][method] = {
-                "seeds": int(c.num_seeds), "steps": summary["steps"], "target_steps": int(c.num_steps),
-                "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],
-                "checkpoint_step": ev.get("step"), "stages": ev["table"]["stages"],
-                "train_timing_s": summary.get("timing_s"), "eval_seed_wall_time_s": ev.get("seed_wall_time_s"),
-                "workdir": str(wd),
-            }
-            _write(out, results)
+        if "method" in part:
             print(markdown(results), flush=True)
+
+    if args.jobs == 1:
+        for task in args.tasks:
+            done(record_task(task, configs[(task, args.methods[0])], args))
+            for method in args.methods:
+                done(run_method(task, method, configs[(task, method)], args))
+        return 0
+    spec_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}
+    specs = [dict(name=f"record_{t}", phase="record", task=t, args=spec_args) for t in args.tasks]
+    failed = run_jobs(specs, args.jobs, out, done)
+    recorded = [t for t in args.tasks if f"record_{t}" not in failed]
+    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, args=spec_args)
+             for t in recorded for m in args.methods]
+    failed += run_jobs(specs, args.jobs, out, done)
+    command["wall_s"] = time.time() - t_command
+    _write(out, results)
+    if failed:
+        print(f"failed: {', '.join(failed)} (logs in {out / 'logs'})", file=sys.stderr)
+        return 1
     return 0
 
 

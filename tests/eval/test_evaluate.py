@@ -328,6 +328,54 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
+def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys, monkeypatch):
+    # bench/reproduce.py --jobs: each phase runs in its own process; finished parts are merged as
+    # they arrive, a failing child is named with the end of its log, and the others still finish.
+    from bench import reproduce
+
+    child = (
+        "import json, sys\n"
+        "spec = json.load(open(sys.argv[1]))\n"
+        "if spec['name'] == 'insertion_act':\n"
+        "    print('boom: no demonstrations'); sys.exit(3)\n"
+        "part = {'task': spec['task'], 'method': spec['method'], 'train_s': 2.0, 'eval_s': 1.0,\n"
+        "        'entry': {'stages': {'A': {'mean': 50.0, 'std': 0.0}}, 'seeds': 1, 'steps': 5}}\n"
+        "json.dump(part, open(spec['part'], 'w'))\n"
+    )
+
+    def launch(spec_file, log):
+        return subprocess.Popen([sys.executable, "-c", child, str(spec_file)], stdout=log, stderr=subprocess.STDOUT)
+
+    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, args={})
+             for t in ("transfer_cube", "insertion") for m in ("wavelet", "act")]
+    results = {"tasks": {}, "wall_time_s": {}, "scripted_success_rate": {}}
+    done = []
+    failed = reproduce.run_jobs(specs, 3, tmp_path, lambda part: (done.append(part), reproduce._merge(results, part)),
+                                launch=launch)
+    assert failed == ["insertion_act"]
+    assert sorted(f"{d['task']}_{d['method']}" for d in done) == ["insertion_wavelet", "transfer_cube_act",
+                                                                   "transfer_cube_wavelet"]
+    assert results["tasks"]["transfer_cube"]["act"]["stages"]["A"]["mean"] == 50.0
+    assert results["wall_time_s"]["insertion"] == {"train_wavelet": 2.0, "eval_wavelet": 1.0}
+    out = capsys.readouterr().out
+    assert "insertion_act FAILED (exit code 3)" in out and "boom: no demonstrations" in out
+    assert "boom" in (tmp_path / "logs" / "insertion_act.log").read_text()
+    # recordings merge into the per-task times; a second recording adds to the first
+    for s in (3.0, 4.0):
+        reproduce._merge(results, {"task": "insertion", "record_s": s, "success_rate": 1.0})
+    assert results["wall_time_s"]["insertion"]["record"] == 7.0 and results["scripted_success_rate"]["insertion"] == 1.0
+    # each child gets its share of the accelerator's memory, unless the caller chose
+    monkeypatch.setattr(reproduce, "_USER_MEMORY_ENV", {})
+    monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    env = reproduce._child_env(4)
+    assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.225" and "XLA_PYTHON_CLIENT_PREALLOCATE" not in env
+    monkeypatch.setattr(reproduce, "_USER_MEMORY_ENV", {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.1"})
+    assert reproduce._child_env(4)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.1"
+    with pytest.raises(SystemExit):
+        reproduce.main(["--jobs", "0", "--out", str(tmp_path / "never")])
+    assert "--jobs must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_missing_video_encoder_keeps_the_table(tmp_path, monkeypatch):
     # A machine without an H.264 encoder: eval.json and eval.md are written, the videos are skipped
     # with a warning and the reason, and no half-written MP4 is left behind.
