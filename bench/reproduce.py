@@ -9,9 +9,11 @@
     python bench/reproduce.py --tasks transfer_cube --methods act --seeds 3 \\
         --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
     # or both tasks and both methods at once, four processes on one GPU: their compiles (host work,
-    # minutes each) overlap one another and the others' training
+    # minutes each) overlap one another and the others' training; a policy's second run starts once
+    # its first has compiled, and takes its autotuning from the compilation cache (on one H200, without
+    # that gate, this took 1029 s from nothing to both tables: docs/results.md)
     python bench/reproduce.py --tasks transfer_cube,insertion --methods wavelet,act --jobs 4 --seeds 3 \\
-        --image 120x160 --steps 10000 --max-train-seconds 950 --record-batch 100 --out runs/reproduce
+        --image 120x160 --steps 10000 --max-train-seconds 720 --record-batch 100 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python bench/reproduce.py --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
 
@@ -174,14 +176,14 @@ def record_task(task: str, c0, args) -> dict:
     return {"task": task, "record_s": time.time() - t0, "success_rate": rec.get("success_rate")}
 
 
-def run_method(task: str, method: str, c, args) -> dict:
+def run_method(task: str, method: str, c, args, on_first_step=None) -> dict:
     """Trains (or resumes) all seeds of one (task, method) and evaluates each seed."""
     from wavelet_jax.evaluation.evaluate import evaluate_workdir
     from wavelet_jax.train import train_and_evaluate
 
     wd = Path(args.out) / "runs" / f"{task}_{method}"
     t0 = time.time()
-    summary = train_and_evaluate(c, wd)
+    summary = train_and_evaluate(c, wd, on_first_step=on_first_step)
     train_s = time.time() - t0
     t0 = time.time()
     ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
@@ -215,17 +217,27 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> l
     """Runs ``specs`` (one phase each) as at most ``jobs`` concurrent child processes of this script;
     calls ``on_done(part)`` as each succeeds and returns the names of those that failed. Each child
     logs to ``<out>/logs/<name>.log`` and writes its result to ``<out>/parts/<name>.json``.
-    ``launch(spec, log_file) -> Popen`` starts one child (a test hook; default: this script)."""
+
+    A spec with a ``group`` (its policy) starts only once the first-started run of that group has
+    finished its first train step (it writes ``<out>/parts/<name>.ready``) or has ended: runs of one
+    policy have the same convolutions, so the later ones find their autotuning results in the
+    compilation cache instead of autotuning them again while the first does, and the first
+    autotunes on a device the others do not yet crowd. Specs of other groups start meanwhile.
+    ``launch(spec_file, log) -> Popen`` starts one child (a test hook; default: this script)."""
     import subprocess
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
     (out / "parts").mkdir(parents=True, exist_ok=True)
 
+    def ready_file(name):
+        return out / "parts" / f"{name}.ready"
+
     def start(spec):
         part = out / "parts" / f"{spec['name']}.json"
         part.unlink(missing_ok=True)
+        ready_file(spec["name"]).unlink(missing_ok=True)
         spec_file = out / "parts" / f"{spec['name']}.spec.json"
-        spec_file.write_text(json.dumps({**spec, "part": str(part)}))
+        spec_file.write_text(json.dumps({**spec, "part": str(part), "ready": str(ready_file(spec["name"]))}))
         log = open(out / "logs" / f"{spec['name']}.log", "a")
         log.write(f"\n==== {time.strftime('%Y-%m-%d %H:%M:%S')} {spec['name']}\n")
         log.flush()
@@ -236,14 +248,27 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> l
                                     stdout=log, stderr=subprocess.STDOUT, env=_child_env(jobs))
         return proc, log, part, time.time()
 
-    queue, running, failed = list(specs), {}, []
+    def stamp():
+        return time.strftime("%H:%M:%S")
+
+    queue, running, failed, leaders, waiting = list(specs), {}, [], {}, set()
     try:
         while queue or running:
-            while queue and len(running) < jobs:
-                spec = queue.pop(0)
-                running[spec["name"]] = start(spec)
-                print(f"[{time.strftime('%H:%M:%S')}] started {spec['name']} "
-                      f"(log: {out / 'logs' / (spec['name'] + '.log')})", flush=True)
+            for spec in list(queue):
+                if len(running) >= jobs:
+                    break
+                group, name = spec.get("group"), spec["name"]
+                lead = leaders.get(group)
+                if lead is not None and lead in running and not ready_file(lead).exists():
+                    if name not in waiting:
+                        waiting.add(name)
+                        print(f"[{stamp()}] {name} waits for {lead}'s first train step (its compile)", flush=True)
+                    continue
+                queue.remove(spec)
+                running[name] = start(spec)
+                if group is not None:
+                    leaders.setdefault(group, name)
+                print(f"[{stamp()}] started {name} (log: {out / 'logs' / (name + '.log')})", flush=True)
             time.sleep(0.2)
             for name, (proc, log, part, t0) in list(running.items()):
                 rc = proc.poll()
@@ -253,12 +278,12 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> l
                 del running[name]
                 dt = time.time() - t0
                 if rc == 0 and part.exists():
-                    print(f"[{time.strftime('%H:%M:%S')}] {name} finished in {dt:.0f} s", flush=True)
+                    print(f"[{stamp()}] {name} finished in {dt:.0f} s", flush=True)
                     on_done(json.loads(part.read_text()))
                 else:
                     failed.append(name)
                     tail = (out / "logs" / f"{name}.log").read_text().splitlines()[-15:]
-                    print(f"[{time.strftime('%H:%M:%S')}] {name} FAILED (exit code {rc}) after {dt:.0f} s; "
+                    print(f"[{stamp()}] {name} FAILED (exit code {rc}) after {dt:.0f} s; "
                           f"the end of its log:\n" + "\n".join("    " + t for t in tail), flush=True)
     finally:
         for proc, log, _, _ in running.values():  # stopped (a signal, an error here): end the children too
@@ -295,7 +320,9 @@ def _child(spec_file: str) -> int:
     if spec["phase"] == "record":
         part = record_task(task, run_config(task, args.methods[0], args), args)
     else:
-        part = run_method(task, spec["method"], run_config(task, spec["method"], args), args)
+        ready = Path(spec["ready"])
+        part = run_method(task, spec["method"], run_config(task, spec["method"], args), args,
+                          on_first_step=lambda seconds: ready.write_text(f"{seconds}\n"))
     from wavelet_jax.evaluation.report import write_json
 
     write_json(spec["part"], part)
@@ -335,6 +362,10 @@ def main(argv=None) -> int:
                         "set): compiling is host work, so concurrent runs overlap their compiles and keep "
                         "the accelerator busy. The demonstrations are recorded first, one process per "
                         "task; each process logs to <out>/logs/. 1: everything in this process, in order")
+    p.add_argument("--compilation-cache", default=None, metavar="DIR",
+                   help="JAX's persistent compilation cache, which on a GPU also keeps XLA's autotuning "
+                        "results: a resumed command and the later runs of one policy skip those compiles "
+                        "(default: $JAX_COMPILATION_CACHE_DIR, else <out>/jax_cache; 'none': off)")
     p.add_argument("--autotune-level", type=int, choices=range(5), default=None, metavar="0-4",
                    help="XLA's GPU autotuning (XLA_FLAGS --xla_gpu_autotune_level; 0: none, cuDNN's and "
                         "XLA's heuristics pick the kernels; default: XLA's own, 4). On one H200 the 3-seed "
@@ -373,6 +404,12 @@ def main(argv=None) -> int:
     for c in configs.values():
         check_config(c)  # every config error before any work
     out.mkdir(parents=True, exist_ok=True)
+    cache = args.compilation_cache or os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(out / "jax_cache")
+    if cache != "none":
+        import jax
+
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # the children's
+        jax.config.update("jax_compilation_cache_dir", cache)  # this process's (jax read the variable at import)
     previous = {}
     if (out / "reproduce.json").exists():
         previous = json.loads((out / "reproduce.json").read_text())
@@ -408,7 +445,7 @@ def main(argv=None) -> int:
     specs = [dict(name=f"record_{t}", phase="record", task=t, args=spec_args) for t in args.tasks]
     failed = run_jobs(specs, args.jobs, out, done)
     recorded = [t for t in args.tasks if f"record_{t}" not in failed]
-    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, args=spec_args)
+    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, group=m, args=spec_args)
              for t in recorded for m in args.methods]
     failed += run_jobs(specs, args.jobs, out, done)
     command["wall_s"] = time.time() - t_command

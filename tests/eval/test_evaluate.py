@@ -329,24 +329,28 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
 
 
 def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys, monkeypatch):
-    # bench/reproduce.py --jobs: each phase runs in its own process; finished parts are merged as
-    # they arrive, a failing child is named with the end of its log, and the others still finish.
+    # bench/reproduce.py --jobs: each phase runs in its own process; a run of a policy whose first
+    # run has not finished its first step waits (the compile gate); finished parts are merged as
+    # they arrive; a failing child is named with the end of its log, and the others still finish.
     from bench import reproduce
 
     child = (
-        "import json, sys\n"
+        "import json, os, sys, time\n"
         "spec = json.load(open(sys.argv[1]))\n"
         "if spec['name'] == 'insertion_act':\n"
         "    print('boom: no demonstrations'); sys.exit(3)\n"
+        "saw = os.path.exists(spec['ready'].replace('insertion_', 'transfer_cube_'))\n"
+        "if spec['task'] == 'transfer_cube':\n"
+        "    time.sleep(0.5); open(spec['ready'], 'w').write('1.0'); time.sleep(0.5)\n"
         "part = {'task': spec['task'], 'method': spec['method'], 'train_s': 2.0, 'eval_s': 1.0,\n"
-        "        'entry': {'stages': {'A': {'mean': 50.0, 'std': 0.0}}, 'seeds': 1, 'steps': 5}}\n"
+        "        'entry': {'stages': {'A': {'mean': 50.0, 'std': 0.0}}, 'saw_first_ready': saw}}\n"
         "json.dump(part, open(spec['part'], 'w'))\n"
     )
 
     def launch(spec_file, log):
         return subprocess.Popen([sys.executable, "-c", child, str(spec_file)], stdout=log, stderr=subprocess.STDOUT)
 
-    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, args={})
+    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, group=m, args={})
              for t in ("transfer_cube", "insertion") for m in ("wavelet", "act")]
     results = {"tasks": {}, "wall_time_s": {}, "scripted_success_rate": {}}
     done = []
@@ -356,9 +360,12 @@ def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys, monk
     assert sorted(f"{d['task']}_{d['method']}" for d in done) == ["insertion_wavelet", "transfer_cube_act",
                                                                    "transfer_cube_wavelet"]
     assert results["tasks"]["transfer_cube"]["act"]["stages"]["A"]["mean"] == 50.0
+    assert results["tasks"]["insertion"]["wavelet"]["saw_first_ready"] is True  # started after the gate opened
+    assert results["tasks"]["transfer_cube"]["wavelet"]["saw_first_ready"] is False
     assert results["wall_time_s"]["insertion"] == {"train_wavelet": 2.0, "eval_wavelet": 1.0}
     out = capsys.readouterr().out
     assert "insertion_act FAILED (exit code 3)" in out and "boom: no demonstrations" in out
+    assert "insertion_wavelet waits for transfer_cube_wavelet's first train step" in out
     assert "boom" in (tmp_path / "logs" / "insertion_act.log").read_text()
     # recordings merge into the per-task times; a second recording adds to the first
     for s in (3.0, 4.0):

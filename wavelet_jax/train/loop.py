@@ -17,7 +17,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -179,8 +179,13 @@ def _init_distributed(config) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
+                       on_first_step: Callable[[float], None] | None = None) -> dict:
     """Trains (or resumes) the run of ``config`` in ``workdir``; returns a summary dict.
+
+    ``on_first_step(seconds)``, if given, is called once this command's first step has run (its
+    compile included), with its wall time: e.g. to start another run once this one's compiled
+    programs and autotuning results are in the compilation cache.
 
     Raises ``ConfigError`` (before any work) for a bad config, ``NonFiniteLossError`` when the
     loss stops being finite (the last good checkpoint stays intact).
@@ -387,6 +392,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 timing["first_step_s"] = time.time() - t_loop
                 if jax.process_index() == 0:
                     tqdm.write(f"first step (compile included): {timing['first_step_s']:.1f} s")
+                if on_first_step is not None:
+                    on_first_step(timing["first_step_s"])
             pending.append((step, m))
             pbar.update(1)
             stopped_early = time_limit > 0 and step < num_steps and time.time() - t_loop >= time_limit
