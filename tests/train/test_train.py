@@ -117,14 +117,19 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
 
 
 def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_path):
-    # max_train_seconds ends a command at a checkpoint; the same command again finishes the run
-    # and lands on the parameters of an uninterrupted one (run_s2: the same config, 12 steps).
+    # max_train_seconds, or a STOP file in the workdir, ends a command at a checkpoint; the same
+    # command again finishes the run and lands on the parameters of an uninterrupted one (run_s2:
+    # the same config, 12 steps).
     wd = tmp_path / "limited"
     calls = []
     first = train_and_evaluate(tiny_config(data_dir, num_seeds=2, max_train_seconds=1e-6), wd, on_first_step=calls.append)
     assert first["steps"] == 1 and first["complete"] is False
     assert calls == [first["timing_s"]["first_step_s"]]  # called once, with the first step's time
     assert [p.name for p in (wd / "checkpoints").iterdir() if p.name.isdigit()] == ["1"]
+    (wd / "STOP").touch()  # asked from outside: the next command stops after one step, then goes on
+    stopped = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
+    assert stopped["steps"] == 2 and stopped["complete"] is False and not (wd / "STOP").exists()
+    assert sorted(p.name for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == ["1", "2"]
     second = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd, on_first_step=calls.append)
     assert second["steps"] == 12 and second["complete"] is True
     assert len(calls) == 2  # once per command: the resumed one's first step too

@@ -179,6 +179,9 @@ def _init_distributed(config) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
+STOP_FILE = "STOP"  # in a workdir: the running command stops at its next step (validated, checkpointed)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
                        on_first_step: Callable[[float], None] | None = None) -> dict:
     """Trains (or resumes) the run of ``config`` in ``workdir``; returns a summary dict.
@@ -377,6 +380,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # A wall-clock budget for this command (0 = none): the run stops at the first step past it
     # as at a boundary (validate, checkpoint) and the next command resumes it.
     time_limit = float(config.get("max_train_seconds", 0) or 0)
+    # A file named STOP in the workdir ends the command the same way, at the next step (for a run
+    # whose time is cut short from outside: it still validates, checkpoints and returns).
+    stop_file = workdir / STOP_FILE
     t_loop = time.time()
     timing["setup_s"] = t_loop - t_start - timing["data_s"]
     stopped_early = False
@@ -396,7 +402,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                     on_first_step(timing["first_step_s"])
             pending.append((step, m))
             pbar.update(1)
-            stopped_early = time_limit > 0 and step < num_steps and time.time() - t_loop >= time_limit
+            stop_asked = step < num_steps and stop_file.exists()
+            stopped_early = stop_asked or (time_limit > 0 and step < num_steps and time.time() - t_loop >= time_limit)
             boundary = step == num_steps or stopped_early
             do_val = val_every > 0 and (step % val_every == 0 or boundary)
             do_ckpt = (ckpt_every > 0 and step % ckpt_every == 0) or boundary
@@ -419,7 +426,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 save_latest(step)
                 last_saved = step
             if stopped_early:
-                print(f"stopping at step {step} of {num_steps}: max_train_seconds={time_limit:g} reached; "
+                why = f"{stop_file} found (now removed)" if stop_asked else f"max_train_seconds={time_limit:g} reached"
+                if stop_asked:
+                    stop_file.unlink(missing_ok=True)
+                print(f"stopping at step {step} of {num_steps}: {why}; "
                       f"the same command resumes from {workdir / 'checkpoints'}", flush=True)
                 break
         if not stopped_early:
