@@ -441,6 +441,10 @@ def main(argv=None) -> int:
             for method in args.methods:
                 done(run_method(task, method, configs[(task, method)], args))
         return 0
+    import signal
+
+    # A SIGTERM to this process alone (not its group) still ends the children (run_jobs' finally).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     spec_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}
     specs = [dict(name=f"record_{t}", phase="record", task=t, args=spec_args) for t in args.tasks]
     failed = run_jobs(specs, args.jobs, out, done)
