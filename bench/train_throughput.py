@@ -11,6 +11,8 @@ and, per seed count S, the wall time of one vmapped step of S seeds and its rati
 Each row also carries XLA's floating-point operation count of the lowered step and the rate it
 implies (TFLOP/s), which says how close the step runs to the accelerator's arithmetic peak (not
 for several seeds under ``--seed-axis map``: XLA counts the body of the seed loop once).
+Each row also counts the step's convolutions, all and distinct: XLA's GPU backend autotunes every
+distinct one while compiling, so the distinct count tracks the step's compile time there.
 ``--profile N`` adds to each row where N traced steps spent their time (``bench/profile_trace.py``).
 """
 
@@ -38,6 +40,18 @@ def step_flops(program) -> float | None:
         return None
     flops = (cost or {}).get("flops")
     return float(flops) if flops and flops > 0 else None
+
+
+def conv_counts(lowered) -> dict:
+    """The convolutions of a lowered step: how many, and how many distinct ones (operand types and
+    attributes): XLA's GPU backend autotunes each distinct convolution, so the distinct count is a
+    measure of the step's compile cost on a GPU."""
+    import re
+
+    sigs = [line.split("=", 1)[1].strip() for line in lowered.as_text().splitlines()
+            if "stablehlo.convolution" in line and "=" in line]
+    sigs = [re.sub(r"%[\w#.]+", "%", s) for s in sigs]  # operand names apart, the same convolution
+    return {"convolutions": len(sigs), "distinct_convolutions": len(set(sigs))}
 
 
 def main(argv=None) -> int:
@@ -109,8 +123,11 @@ def main(argv=None) -> int:
         lowered = step.lower(state, batch)
         if args.count_only:
             flops = count(lowered, num_seeds)
-            tqdm.write(f"{dtype} x{num_seeds} seeds: {flops or 0:.4g} FLOP per step")
-            return dict(flops_per_step=flops, flops_per_sample=flops / (num_seeds * args.batch) if flops else None)
+            convs = conv_counts(lowered)
+            tqdm.write(f"{dtype} x{num_seeds} seeds: {flops or 0:.4g} FLOP per step, {convs['convolutions']} "
+                       f"convolutions ({convs['distinct_convolutions']} distinct)")
+            return dict(flops_per_step=flops, flops_per_sample=flops / (num_seeds * args.batch) if flops else None,
+                        **convs)
         step = lowered.compile()  # compiled ahead, so its time is reported apart
         t2 = time.perf_counter()
         tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
@@ -123,7 +140,8 @@ def main(argv=None) -> int:
         t = time_fn(run, warmup=2, repeats=args.repeats)
         flops = count(lowered, num_seeds)
         row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
-                   flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None)
+                   flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
+                   **conv_counts(lowered))
         if args.profile:
             keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
             row["profile"] = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
