@@ -243,3 +243,16 @@ def test_a_negative_profile_count_is_refused(script, extra, message):
     r = subprocess.run([sys.executable, script, "--profile", "-1", *extra], cwd=REPO, capture_output=True, text=True,
                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert r.returncode == 2 and message in r.stderr
+
+
+def test_conv_counts_tells_distinct_convolutions():
+    # bench/train_throughput.py: two convolutions of one shape and attributes count once as
+    # distinct; another stride, or another kernel shape, is another one.
+    from bench.train_throughput import conv_counts
+
+    def f(x, k, k2):
+        conv = lambda a, b, s: jax.lax.conv_general_dilated(a, b, (s, s), "SAME")  # noqa: E731
+        return conv(x, k, 1) + conv(x * 2, k, 1), conv(x, k, 2), conv(x, k2, 1)
+
+    x, k, k2 = jnp.ones((1, 3, 8, 8)), jnp.ones((4, 3, 3, 3)), jnp.ones((4, 3, 1, 1))
+    assert conv_counts(jax.jit(f).lower(x, k, k2)) == {"convolutions": 4, "distinct_convolutions": 3}
