@@ -354,8 +354,11 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default="best", help="checkpoint evaluated: best | latest | STEP")
     p.add_argument("--loader", choices=("device", "grain"), default="device")
     p.add_argument("--max-train-seconds", type=float, default=0.0,
-                   help="wall-clock budget of each training run in this command, from its first step "
-                        "(0 = none); the same command again resumes the runs from their checkpoints")
+                   help="wall-clock budget of each training run in this command, from the start of its "
+                        "step loop (the first step's compile included; 0 = none); the same command again "
+                        "resumes the runs from their checkpoints. A file named STOP in a run's workdir "
+                        "(<out>/runs/<task>_<method>/) ends its training at the next step the same way, "
+                        "and its evaluation follows")
     p.add_argument("--jobs", type=int, default=1,
                    help="run up to N (task, method) runs at once, each in its own process on the same "
                         "device(s) with 0.9/N of each accelerator's memory (unless XLA_PYTHON_CLIENT_* is "
