@@ -213,7 +213,7 @@ def _merge(results: dict, part: dict) -> None:
     results["tasks"][task][m] = part["entry"]
 
 
-def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> list[str]:
+def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=None) -> list[str]:
     """Runs ``specs`` (one phase each) as at most ``jobs`` concurrent child processes of this script;
     calls ``on_done(part)`` as each succeeds and returns the names of those that failed. Each child
     logs to ``<out>/logs/<name>.log`` and writes its result to ``<out>/parts/<name>.json``.
@@ -223,7 +223,8 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> l
     policy have the same convolutions, so the later ones find their autotuning results in the
     compilation cache instead of autotuning them again while the first does, and the first
     autotunes on a device the others do not yet crowd. Specs of other groups start meanwhile.
-    ``launch(spec_file, log) -> Popen`` starts one child (a test hook; default: this script)."""
+    ``env``: the children's environment (``_child_env``); ``launch(spec_file, log) -> Popen`` starts
+    one child (a test hook; default: this script)."""
     import subprocess
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -245,7 +246,7 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> l
             proc = launch(spec_file, log)
         else:
             proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--child", str(spec_file)],
-                                    stdout=log, stderr=subprocess.STDOUT, env=_child_env(jobs))
+                                    stdout=log, stderr=subprocess.STDOUT, env=env)
         return proc, log, part, time.time()
 
     def stamp():
@@ -297,18 +298,14 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None) -> l
     return failed
 
 
-def _child_env(jobs: int) -> dict:
-    """A child's environment: its share of each accelerator's memory, unless the caller set one."""
-    env = dict(os.environ)
-    env.pop("XLA_PYTHON_CLIENT_PREALLOCATE", None)  # set for this (parent) process only
-    env.update(_USER_MEMORY_ENV)
-    if not any(k in _USER_MEMORY_ENV for k in ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE")):
+def _child_env(base, jobs: int) -> dict:
+    """The children's environment: ``base`` (this command's, before it changed its own memory
+    settings) with each child's share of each accelerator's memory, unless ``base`` sets one."""
+    env = dict(base)
+    if not any(k in env for k in ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE")):
         env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / max(jobs, 1):.3f}"
     env.setdefault("TQDM_MININTERVAL", "10")  # the logs are files: fewer progress-bar lines
     return env
-
-
-_USER_MEMORY_ENV: dict = {}
 
 
 def _child(spec_file: str) -> int:
@@ -387,10 +384,10 @@ def main(argv=None) -> int:
         p.error(f"--steps must be >= 1, got {args.steps}")
     if args.autotune_level is not None:  # before the first use of a device, which reads XLA_FLAGS
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_autotune_level={args.autotune_level}".strip()
+    base_env = dict(os.environ)
     if args.jobs > 1:
         # The children share the accelerators: this process takes no memory ahead (it only names
-        # the machine), and each child gets its share (_child_env).
-        _USER_MEMORY_ENV.update({k: v for k, v in os.environ.items() if k.startswith("XLA_PYTHON_CLIENT_")})
+        # the machine), and each child gets its share (_child_env, from the environment before this).
         os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
     if args.dtype == "auto":
         import jax
@@ -408,10 +405,12 @@ def main(argv=None) -> int:
         check_config(c)  # every config error before any work
     out.mkdir(parents=True, exist_ok=True)
     cache = args.compilation_cache or os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(out / "jax_cache")
-    if cache != "none":
+    if cache == "none":
+        base_env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    else:
         import jax
 
-        os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # the children's
+        base_env["JAX_COMPILATION_CACHE_DIR"] = cache  # the children's
         jax.config.update("jax_compilation_cache_dir", cache)  # this process's (jax read the variable at import)
     previous = {}
     if (out / "reproduce.json").exists():
@@ -448,13 +447,14 @@ def main(argv=None) -> int:
 
     # A SIGTERM to this process alone (not its group) still ends the children (run_jobs' finally).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    env = _child_env(base_env, args.jobs)
     spec_args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}
     specs = [dict(name=f"record_{t}", phase="record", task=t, args=spec_args) for t in args.tasks]
-    failed = run_jobs(specs, args.jobs, out, done)
+    failed = run_jobs(specs, args.jobs, out, done, env=env)
     recorded = [t for t in args.tasks if f"record_{t}" not in failed]
     specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, group=m, args=spec_args)
              for t in recorded for m in args.methods]
-    failed += run_jobs(specs, args.jobs, out, done)
+    failed += run_jobs(specs, args.jobs, out, done, env=env)
     command["wall_s"] = time.time() - t_command
     _write(out, results)
     if failed:

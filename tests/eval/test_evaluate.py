@@ -328,7 +328,7 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
-def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys, monkeypatch):
+def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys):
     # bench/reproduce.py --jobs: each phase runs in its own process; a run of a policy whose first
     # run has not finished its first step waits (the compile gate); finished parts are merged as
     # they arrive; a failing child is named with the end of its log, and the others still finish.
@@ -372,12 +372,10 @@ def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys, monk
         reproduce._merge(results, {"task": "insertion", "record_s": s, "success_rate": 1.0})
     assert results["wall_time_s"]["insertion"]["record"] == 7.0 and results["scripted_success_rate"]["insertion"] == 1.0
     # each child gets its share of the accelerator's memory, unless the caller chose
-    monkeypatch.setattr(reproduce, "_USER_MEMORY_ENV", {})
-    monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-    env = reproduce._child_env(4)
-    assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.225" and "XLA_PYTHON_CLIENT_PREALLOCATE" not in env
-    monkeypatch.setattr(reproduce, "_USER_MEMORY_ENV", {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.1"})
-    assert reproduce._child_env(4)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.1"
+    env = reproduce._child_env({"PATH": "/bin"}, 4)
+    assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.225" and env["PATH"] == "/bin"
+    assert reproduce._child_env({"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.1"}, 4)["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.1"
+    assert "XLA_PYTHON_CLIENT_MEM_FRACTION" not in reproduce._child_env({"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}, 4)
     with pytest.raises(SystemExit):
         reproduce.main(["--jobs", "0", "--out", str(tmp_path / "never")])
     assert "--jobs must be >= 1, got 0" in capsys.readouterr().err

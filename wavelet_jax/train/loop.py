@@ -384,6 +384,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # whose time is cut short from outside: it still validates, checkpoints and returns).
     stop_file = workdir / STOP_FILE
     t_loop = time.time()
+    next_stop_check = t_loop  # the file is looked for at most once a second, not at every step
     timing["setup_s"] = t_loop - t_start - timing["data_s"]
     stopped_early = False
     try:
@@ -402,8 +403,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                     on_first_step(timing["first_step_s"])
             pending.append((step, m))
             pbar.update(1)
-            stop_asked = step < num_steps and stop_file.exists()
-            stopped_early = stop_asked or (time_limit > 0 and step < num_steps and time.time() - t_loop >= time_limit)
+            now = time.time()
+            stop_asked = False
+            if step < num_steps and now >= next_stop_check:
+                next_stop_check = now + 1.0
+                stop_asked = stop_file.exists()
+            stopped_early = stop_asked or (time_limit > 0 and step < num_steps and now - t_loop >= time_limit)
             boundary = step == num_steps or stopped_early
             do_val = val_every > 0 and (step % val_every == 0 or boundary)
             do_ckpt = (ckpt_every > 0 and step % ckpt_every == 0) or boundary
