@@ -6,8 +6,9 @@ any field can be overridden afterwards with ``--config.<field>=<value>`` (e.g.
 ``--config.num_seeds=10 --config.optim.lr=3e-4``). If the dataset named by the config is missing
 it is recorded first with the scripted policy. A workdir that already holds checkpoints is resumed.
 To end a running command early without losing work, create a file named STOP in the workdir: the
-run stops at its next step as at the end of ``--config.max_train_seconds`` (validated, checkpointed,
-the file removed), and the same command resumes it later.
+run stops at its next step as at the end of ``--config.max_train_seconds`` (a budget from the step
+loop's start) or at ``--config.train_until`` (a deadline, Unix time): validated, checkpointed, the
+file removed, and the same command resumes it later.
 Outputs in the workdir: checkpoints/ (latest), best/ (best validation), config.json,
 metrics.jsonl, tensorboard/, summary.json, and for the finetune variant finetune.json
 (parameter change from the source run, R_fine, time, success: ``wavelet_jax/train/finetune.py``).

@@ -91,6 +91,7 @@ def run_config(task: str, method: str, args):
     c.data.loader = args.loader
     c.eval.every = 0
     c.max_train_seconds = float(args.max_train_seconds)
+    c.train_until = float(getattr(args, "train_deadline", 0.0) or 0.0)  # Unix time (main sets it)
     c.eval.episodes = args.eval_episodes
     c.eval.batch_size = min(args.eval_batch, args.eval_episodes)
     steps = int(c.num_steps)
@@ -135,9 +136,10 @@ def markdown(results: dict) -> str:
     if cmds:
         lines += ["", "Commands run on this directory (with --jobs > 1 the phases of different runs overlap, "
                   "so the command's wall time is less than the sum of its phases):", "",
-                  "| started | jobs | tasks | methods | max train s | wall s |", "|---|---|---|---|---|---|"]
+                  "| started | jobs | tasks | methods | max train s | train until s | wall s |",
+                  "|---|---|---|---|---|---|---|"]
         lines += [f"| {c['started']} | {c['jobs']} | {','.join(c['tasks'])} | {','.join(c['methods'])} | "
-                  f"{c['max_train_seconds']:g} | {c['wall_s']:.0f} |" for c in cmds]
+                  f"{c['max_train_seconds']:g} | {c.get('train_until', 0):g} | {c['wall_s']:.0f} |" for c in cmds]
     lines += ["", "Wall time per phase (s):", "", "| task | phase | seconds |", "|---|---|---|"]
     for task, phases in results["wall_time_s"].items():
         for phase, s in phases.items():
@@ -356,6 +358,12 @@ def main(argv=None) -> int:
                         "resumes the runs from their checkpoints. A file named STOP in a run's workdir "
                         "(<out>/runs/<task>_<method>/) ends its training at the next step the same way, "
                         "and its evaluation follows")
+    p.add_argument("--train-until", type=float, default=0.0, metavar="SECONDS",
+                   help="a deadline for every training run of this command: SECONDS after its start, "
+                        "each run stops at its next step as at --max-train-seconds (0 = none). Runs "
+                        "that start late (after the demonstrations, or after their policy's first run "
+                        "compiled) stop at the same moment, so a whole pipeline fits a known budget: "
+                        "the budget less the evaluations' time")
     p.add_argument("--jobs", type=int, default=1,
                    help="run up to N (task, method) runs at once, each in its own process on the same "
                         "device(s) with 0.9/N of each accelerator's memory (unless XLA_PYTHON_CLIENT_* is "
@@ -375,6 +383,10 @@ def main(argv=None) -> int:
                    help="further config overrides for every run, e.g. --set optim.lr=3e-4")
     p.add_argument("--out", default="runs/reproduce", help="root of data, workdirs and the tables")
     args = p.parse_args(argv)
+    if not args.train_until >= 0:
+        p.error(f"--train-until must be a number of seconds >= 0 (0: none), got {args.train_until}")
+    # The deadline as a Unix time, computed once here: the children of --jobs get it in their spec.
+    args.train_deadline = time.time() + args.train_until if args.train_until > 0 else 0.0
     if args.video < 0:
         p.error(f"--video must be >= 0, got {args.video}")
     for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch", "jobs"):
@@ -427,7 +439,7 @@ def main(argv=None) -> int:
     }
     t_command = time.time()
     command = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "jobs": args.jobs, "tasks": args.tasks,
-               "methods": args.methods, "max_train_seconds": args.max_train_seconds, "wall_s": 0.0}
+               "methods": args.methods, "max_train_seconds": args.max_train_seconds, "train_until": args.train_until, "wall_s": 0.0}
     results["commands"].append(command)
 
     def done(part):

@@ -207,6 +207,7 @@ def run_config(task: str) -> ml_collections.ConfigDict:
     )
     c.progress = True
     c.max_train_seconds = 0.0  # wall-clock budget of one command (0 = none); the next resumes
+    c.train_until = 0.0  # or a deadline: Unix time at which this command's training stops (0 = none)
     c.debug_nan_at_step = -1  # fault injection for tests: poison the loss at this step
     return c
 

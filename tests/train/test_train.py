@@ -130,6 +130,9 @@ def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_pat
     stopped = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
     assert stopped["steps"] == 2 and stopped["complete"] is False and not (wd / "STOP").exists()
     assert sorted(p.name for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == ["1", "2"]
+    # A deadline already past (train_until, Unix time) stops the command after one step as well.
+    late = train_and_evaluate(tiny_config(data_dir, num_seeds=2, train_until=time.time() - 1.0), wd)
+    assert late["steps"] == 3 and late["complete"] is False
     second = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd, on_first_step=calls.append)
     assert second["steps"] == 12 and second["complete"] is True
     assert len(calls) == 2  # once per command: the resumed one's first step too
@@ -221,6 +224,7 @@ def test_unreadable_checkpoint_falls_back(run_s2, tmp_path, capsys):
         ("image_size", (16, 16), "config.image_size"),
         ("horizon", 12, "config.horizon"),
         ("cameras", ("top", "belly"), "unknown camera 'belly'"),
+        ("train_until", -1.0, "config.train_until"),
     ],
 )
 def test_config_errors_before_any_work(data_dir, tmp_path, field, value, match):

@@ -69,6 +69,10 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     for name in ("log_every", "val_every", "checkpoint_every", "keep_checkpoints"):
         if int(config[name]) < 0:
             raise ConfigError(f"config.{name} must be >= 0, got {config[name]}")
+    for name in ("max_train_seconds", "train_until"):
+        v = float(config.get(name, 0) or 0)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"config.{name} must be a finite number >= 0 (0: none), got {config[name]}")
     if int(config.keep_checkpoints) < 1:
         raise ConfigError(f"config.keep_checkpoints must be >= 1, got {config.keep_checkpoints}")
     # The model's own checks (dtype, norm, head counts, ...) raise ValueError naming the field.

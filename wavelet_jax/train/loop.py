@@ -380,6 +380,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # A wall-clock budget for this command (0 = none): the run stops at the first step past it
     # as at a boundary (validate, checkpoint) and the next command resumes it.
     time_limit = float(config.get("max_train_seconds", 0) or 0)
+    # An absolute deadline (Unix time, 0 = none) ends the command the same way: several runs of one
+    # pipeline stop together, so what follows them (evaluation) fits the pipeline's own budget.
+    deadline = float(config.get("train_until", 0) or 0)
     # A file named STOP in the workdir ends the command the same way, at the next step (for a run
     # whose time is cut short from outside: it still validates, checkpoints and returns).
     stop_file = workdir / STOP_FILE
@@ -408,7 +411,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if step < num_steps and now >= next_stop_check:
                 next_stop_check = now + 1.0
                 stop_asked = stop_file.exists()
-            stopped_early = stop_asked or (time_limit > 0 and step < num_steps and now - t_loop >= time_limit)
+            past_limit = time_limit > 0 and now - t_loop >= time_limit
+            past_deadline = deadline > 0 and now >= deadline
+            stopped_early = stop_asked or (step < num_steps and (past_limit or past_deadline))
             boundary = step == num_steps or stopped_early
             do_val = val_every > 0 and (step % val_every == 0 or boundary)
             do_ckpt = (ckpt_every > 0 and step % ckpt_every == 0) or boundary
@@ -431,7 +436,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 save_latest(step)
                 last_saved = step
             if stopped_early:
-                why = f"{stop_file} found (now removed)" if stop_asked else f"max_train_seconds={time_limit:g} reached"
+                if stop_asked:
+                    why = f"{stop_file} found (now removed)"
+                elif past_limit:
+                    why = f"max_train_seconds={time_limit:g} reached"
+                else:
+                    why = f"train_until={deadline:.0f} ({time.strftime('%H:%M:%S', time.localtime(deadline))}) reached"
                 if stop_asked:
                     stop_file.unlink(missing_ok=True)
                 print(f"stopping at step {step} of {num_steps}: {why}; "
