@@ -154,15 +154,17 @@ def markdown(results: dict) -> str:
             val = t.get("validation_s", 0.0)
             rest = max(t.get("loop_s", 0.0) - first - val, 0.0)
             ev = r.get("eval_seed_wall_time_s") or []
-            rows.append(f"| {task} | {method} | {t.get('setup_s', 0.0):.0f} | {first:.0f} | {val:.0f} | {rest:.0f} | "
+            rows.append(f"| {task} | {method} | {t.get('setup_s', 0.0):.0f} | {t.get('wait_s', 0.0):.0f} | "
+                        f"{first:.0f} | {val:.0f} | {rest:.0f} | "
                         f"{t.get('finish_s', 0.0):.0f} | "
                         f"{ev[0] if ev else 0.0:.0f} | {sum(ev[1:]):.0f} |")
     if rows:
         lines += ["", "Where the training and evaluation time went (s; the last command's run, compiles included "
                   "where named):", "",
-                  "| task | method | train setup | first step (compile) | validation | other steps and checkpoints | "
-                  "final checkpoint writes | eval, first seed (compile) | eval, other seeds |",
-                  "|---|---|---|---|---|---|---|---|---|", *rows]
+                  "| task | method | train setup | wait for the first run's compile | first step (compile) | "
+                  "validation | other steps and checkpoints | final checkpoint writes | eval, first seed (compile) | "
+                  "eval, other seeds |",
+                  "|---|---|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"
 
 
@@ -178,14 +180,14 @@ def record_task(task: str, c0, args) -> dict:
     return {"task": task, "record_s": time.time() - t0, "success_rate": rec.get("success_rate")}
 
 
-def run_method(task: str, method: str, c, args, on_first_step=None) -> dict:
+def run_method(task: str, method: str, c, args, on_first_step=None, before_first_step=None) -> dict:
     """Trains (or resumes) all seeds of one (task, method) and evaluates each seed."""
     from wavelet_jax.evaluation.evaluate import evaluate_workdir
     from wavelet_jax.train import train_and_evaluate
 
     wd = Path(args.out) / "runs" / f"{task}_{method}"
     t0 = time.time()
-    summary = train_and_evaluate(c, wd, on_first_step=on_first_step)
+    summary = train_and_evaluate(c, wd, on_first_step=on_first_step, before_first_step=before_first_step)
     train_s = time.time() - t0
     t0 = time.time()
     ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
@@ -220,11 +222,14 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=
     calls ``on_done(part)`` as each succeeds and returns the names of those that failed. Each child
     logs to ``<out>/logs/<name>.log`` and writes its result to ``<out>/parts/<name>.json``.
 
-    A spec with a ``group`` (its policy) starts only once the first-started run of that group has
-    finished its first train step (it writes ``<out>/parts/<name>.ready``) or has ended: runs of one
-    policy have the same convolutions, so the later ones find their autotuning results in the
-    compilation cache instead of autotuning them again while the first does, and the first
-    autotunes on a device the others do not yet crowd. Specs of other groups start meanwhile.
+    A spec with a ``group`` (its policy) compiles its first step only once the first-started run
+    of that group has finished its first train step (it writes ``<out>/parts/<name>.ready``; this
+    function writes it when that run ends without): runs of one policy have the same
+    convolutions, so the later ones find their autotuning results in the compilation cache
+    instead of autotuning them again while the first does, and the first autotunes on a device
+    the others do not yet crowd. Such a spec is started early, to set itself up meanwhile and
+    then wait (its spec file names the file in ``wait_for``), only when a slot is free that no
+    unblocked spec takes; otherwise it stays queued and specs of other groups start first.
     ``env``: the children's environment (``_child_env``); ``launch(spec_file, log) -> Popen`` starts
     one child (a test hook; default: this script)."""
     import subprocess
@@ -235,12 +240,13 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=
     def ready_file(name):
         return out / "parts" / f"{name}.ready"
 
-    def start(spec):
+    def start(spec, wait_for=None):
         part = out / "parts" / f"{spec['name']}.json"
         part.unlink(missing_ok=True)
         ready_file(spec["name"]).unlink(missing_ok=True)
         spec_file = out / "parts" / f"{spec['name']}.spec.json"
-        spec_file.write_text(json.dumps({**spec, "part": str(part), "ready": str(ready_file(spec["name"]))}))
+        spec_file.write_text(json.dumps({**spec, "part": str(part), "ready": str(ready_file(spec["name"])),
+                                         "wait_for": str(wait_for) if wait_for else None}))
         log = open(out / "logs" / f"{spec['name']}.log", "a")
         log.write(f"\n==== {time.strftime('%Y-%m-%d %H:%M:%S')} {spec['name']}\n")
         log.flush()
@@ -257,21 +263,28 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=
     queue, running, failed, leaders, waiting = list(specs), {}, [], {}, set()
     try:
         while queue or running:
-            for spec in list(queue):
-                if len(running) >= jobs:
-                    break
-                group, name = spec.get("group"), spec["name"]
-                lead = leaders.get(group)
-                if lead is not None and lead in running and not ready_file(lead).exists():
-                    if name not in waiting:
-                        waiting.add(name)
-                        print(f"[{stamp()}] {name} waits for {lead}'s first train step (its compile)", flush=True)
-                    continue
-                queue.remove(spec)
-                running[name] = start(spec)
-                if group is not None:
-                    leaders.setdefault(group, name)
-                print(f"[{stamp()}] started {name} (log: {out / 'logs' / (name + '.log')})", flush=True)
+            # First the specs free to run; then, in slots still free, gated ones that set up early.
+            for early in (False, True):
+                for spec in list(queue):
+                    if len(running) >= jobs:
+                        break
+                    group, name = spec.get("group"), spec["name"]
+                    lead = leaders.get(group)
+                    gated = lead is not None and lead in running and not ready_file(lead).exists()
+                    if gated and not early:
+                        continue
+                    queue.remove(spec)
+                    running[name] = start(spec, wait_for=ready_file(lead) if gated else None)
+                    if group is not None:
+                        leaders.setdefault(group, name)
+                    how = f"; it sets up, then waits for {lead}'s first train step" if gated else ""
+                    print(f"[{stamp()}] started {name} (log: {out / 'logs' / (name + '.log')}){how}", flush=True)
+            for spec in queue:
+                lead = leaders.get(spec.get("group"))
+                if lead in running and spec["name"] not in waiting:
+                    waiting.add(spec["name"])
+                    print(f"[{stamp()}] {spec['name']} waits for a free slot, then for {lead}'s first train step",
+                          flush=True)
             time.sleep(0.2)
             for name, (proc, log, part, t0) in list(running.items()):
                 rc = proc.poll()
@@ -279,6 +292,8 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=
                     continue
                 log.close()
                 del running[name]
+                if not ready_file(name).exists():  # ended before its first step: its followers go on
+                    ready_file(name).write_text("ended\n")
                 dt = time.time() - t0
                 if rc == 0 and part.exists():
                     print(f"[{stamp()}] {name} finished in {dt:.0f} s", flush=True)
@@ -320,8 +335,16 @@ def _child(spec_file: str) -> int:
         part = record_task(task, run_config(task, args.methods[0], args), args)
     else:
         ready = Path(spec["ready"])
+        wait_for = Path(spec["wait_for"]) if spec.get("wait_for") else None
+
+        def wait():
+            if wait_for is not None and not wait_for.exists():
+                print(f"waiting for {wait_for} (another run's first train step) before compiling", flush=True)
+                while not wait_for.exists():
+                    time.sleep(1.0)
+
         part = run_method(task, spec["method"], run_config(task, spec["method"], args), args,
-                          on_first_step=lambda seconds: ready.write_text(f"{seconds}\n"))
+                          on_first_step=lambda seconds: ready.write_text(f"{seconds}\n"), before_first_step=wait)
     from wavelet_jax.evaluation.report import write_json
 
     write_json(spec["part"], part)

@@ -335,20 +335,25 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
 
 def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys):
     # bench/reproduce.py --jobs: each phase runs in its own process; a run of a policy whose first
-    # run has not finished its first step waits (the compile gate); finished parts are merged as
-    # they arrive; a failing child is named with the end of its log, and the others still finish.
+    # run has not finished its first step waits before its own (the compile gate): started early
+    # into a free slot, it is told which file to wait for; a first run that ends without its first
+    # step opens the gate too; finished parts are merged as they arrive; a failing child is named
+    # with the end of its log, and the others still finish.
     from bench import reproduce
 
     child = (
         "import json, os, sys, time\n"
         "spec = json.load(open(sys.argv[1]))\n"
+        "early = spec['wait_for'] is not None\n"
+        "while early and not os.path.exists(spec['wait_for']): time.sleep(0.05)\n"
         "if spec['name'] == 'insertion_act':\n"
         "    print('boom: no demonstrations'); sys.exit(3)\n"
         "saw = os.path.exists(spec['ready'].replace('insertion_', 'transfer_cube_'))\n"
-        "if spec['task'] == 'transfer_cube':\n"
-        "    time.sleep(0.5); open(spec['ready'], 'w').write('1.0'); time.sleep(0.5)\n"
+        "if spec['name'] == 'transfer_cube_wavelet':  # transfer_cube_act never writes its own\n"
+        "    time.sleep(0.5); open(spec['ready'], 'w').write('1.0')\n"
+        "if spec['task'] == 'transfer_cube': time.sleep(1.0)\n"
         "part = {'task': spec['task'], 'method': spec['method'], 'train_s': 2.0, 'eval_s': 1.0,\n"
-        "        'entry': {'stages': {'A': {'mean': 50.0, 'std': 0.0}}, 'saw_first_ready': saw}}\n"
+        "        'entry': {'stages': {'A': {'mean': 50.0, 'std': 0.0}}, 'saw_first_ready': saw, 'early': early}}\n"
         "json.dump(part, open(spec['part'], 'w'))\n"
     )
 
@@ -365,12 +370,16 @@ def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys):
     assert sorted(f"{d['task']}_{d['method']}" for d in done) == ["insertion_wavelet", "transfer_cube_act",
                                                                    "transfer_cube_wavelet"]
     assert results["tasks"]["transfer_cube"]["act"]["stages"]["A"]["mean"] == 50.0
-    assert results["tasks"]["insertion"]["wavelet"]["saw_first_ready"] is True  # started after the gate opened
+    assert results["tasks"]["insertion"]["wavelet"]["saw_first_ready"] is True  # went on after the gate opened
+    assert results["tasks"]["insertion"]["wavelet"]["early"] is True  # the third slot was free: set up early
     assert results["tasks"]["transfer_cube"]["wavelet"]["saw_first_ready"] is False
+    assert results["tasks"]["transfer_cube"]["wavelet"]["early"] is False
+    assert (tmp_path / "parts" / "transfer_cube_act.ready").read_text() == "ended\n"  # written for it
     assert results["wall_time_s"]["insertion"] == {"train_wavelet": 2.0, "eval_wavelet": 1.0}
     out = capsys.readouterr().out
     assert "insertion_act FAILED (exit code 3)" in out and "boom: no demonstrations" in out
-    assert "insertion_wavelet waits for transfer_cube_wavelet's first train step" in out
+    assert ("started insertion_wavelet" in out
+            and "it sets up, then waits for transfer_cube_wavelet's first train step" in out)
     assert "boom" in (tmp_path / "logs" / "insertion_act.log").read_text()
     # recordings merge into the per-task times; a second recording adds to the first
     for s in (3.0, 4.0):

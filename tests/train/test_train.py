@@ -131,8 +131,12 @@ def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_pat
     assert stopped["steps"] == 2 and stopped["complete"] is False and not (wd / "STOP").exists()
     assert sorted(p.name for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == ["1", "2"]
     # A deadline already past (train_until, Unix time) stops the command after one step as well.
-    late = train_and_evaluate(tiny_config(data_dir, num_seeds=2, train_until=time.time() - 1.0), wd)
+    # before_first_step runs once, after the set-up, and its time is the summary's wait_s.
+    hooks = []
+    late = train_and_evaluate(tiny_config(data_dir, num_seeds=2, train_until=time.time() - 1.0), wd,
+                              before_first_step=lambda: (time.sleep(0.3), hooks.append(1)))
     assert late["steps"] == 3 and late["complete"] is False
+    assert hooks == [1] and late["timing_s"]["wait_s"] >= 0.3
     second = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd, on_first_step=calls.append)
     assert second["steps"] == 12 and second["complete"] is True
     assert len(calls) == 2  # once per command: the resumed one's first step too

@@ -183,12 +183,16 @@ STOP_FILE = "STOP"  # in a workdir: the running command stops at its next step (
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
-                       on_first_step: Callable[[float], None] | None = None) -> dict:
+                       on_first_step: Callable[[float], None] | None = None,
+                       before_first_step: Callable[[], None] | None = None) -> dict:
     """Trains (or resumes) the run of ``config`` in ``workdir``; returns a summary dict.
 
     ``on_first_step(seconds)``, if given, is called once this command's first step has run (its
     compile included), with its wall time: e.g. to start another run once this one's compiled
-    programs and autotuning results are in the compilation cache.
+    programs and autotuning results are in the compilation cache. ``before_first_step()``, if
+    given, is called once the run is set up, before its first step is compiled: e.g. to wait
+    until another run's ``on_first_step`` (its time is ``timing_s["wait_s"]``, and it does not
+    count towards ``max_train_seconds``).
 
     Raises ``ConfigError`` (before any work) for a bad config, ``NonFiniteLossError`` when the
     loss stops being finite (the last good checkpoint stays intact).
@@ -386,9 +390,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # A file named STOP in the workdir ends the command the same way, at the next step (for a run
     # whose time is cut short from outside: it still validates, checkpoints and returns).
     stop_file = workdir / STOP_FILE
+    t_wait = time.time()
+    if before_first_step is not None:
+        before_first_step()
     t_loop = time.time()
     next_stop_check = t_loop  # the file is looked for at most once a second, not at every step
-    timing["setup_s"] = t_loop - t_start - timing["data_s"]
+    timing["wait_s"] = t_loop - t_wait
+    timing["setup_s"] = t_wait - t_start - timing["data_s"]
     stopped_early = False
     try:
         while step < num_steps:
