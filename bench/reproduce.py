@@ -462,7 +462,8 @@ def main(argv=None) -> int:
     }
     t_command = time.time()
     command = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "jobs": args.jobs, "tasks": args.tasks,
-               "methods": args.methods, "max_train_seconds": args.max_train_seconds, "train_until": args.train_until, "wall_s": 0.0}
+               "methods": args.methods, "max_train_seconds": args.max_train_seconds,
+               "train_until": args.train_until, "wall_s": 0.0}
     results["commands"].append(command)
 
     def done(part):
