@@ -210,7 +210,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # ---- data --------------------------------------------------------------------------------
     data_dir = ensure_dataset(config)
     # Where a command's time goes (summary.json "timing_s"): data (recorded here if missing),
-    # setup (model, optimizer, initial or restored state, data to the device), the first step
+    # setup (model, optimizer, initial or restored state, data to the device), the wait in
+    # before_first_step, the first step
     # (its compile included), validation, the step loop in all, and finishing (checkpoint writes).
     timing = {"data_s": time.time() - t_start}
     train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
