@@ -91,7 +91,7 @@ def run_config(task: str, method: str, args):
     c.data.loader = args.loader
     c.eval.every = 0
     c.max_train_seconds = float(args.max_train_seconds)
-    c.train_until = float(getattr(args, "train_deadline", 0.0) or 0.0)  # Unix time (main sets it)
+    c.train_until = float(args.train_deadline)  # Unix time (main sets it from --train-until)
     c.eval.episodes = args.eval_episodes
     c.eval.batch_size = min(args.eval_batch, args.eval_episodes)
     steps = int(c.num_steps)
@@ -292,8 +292,8 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=
                     continue
                 log.close()
                 del running[name]
-                if not ready_file(name).exists():  # ended before its first step: its followers go on
-                    ready_file(name).write_text("ended\n")
+                if name in leaders.values() and not ready_file(name).exists():  # ended before its first step:
+                    ready_file(name).write_text("ended\n")  # its followers go on
                 dt = time.time() - t0
                 if rc == 0 and part.exists():
                     print(f"[{stamp()}] {name} finished in {dt:.0f} s", flush=True)

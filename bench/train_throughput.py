@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 
@@ -46,8 +47,6 @@ def conv_counts(lowered) -> dict:
     """The convolutions of a lowered step: how many, and how many distinct ones (operand types and
     attributes): XLA's GPU backend autotunes each distinct convolution, so the distinct count is a
     measure of the step's compile cost on a GPU."""
-    import re
-
     sigs = [line.split("=", 1)[1].strip() for line in lowered.as_text().splitlines()
             if "stablehlo.convolution" in line and "=" in line]
     sigs = [re.sub(r"%[\w#.]+", "%", s) for s in sigs]  # operand names apart, the same convolution

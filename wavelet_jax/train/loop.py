@@ -382,11 +382,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 disable=jax.process_index() != 0 or not config.get("progress", True), dynamic_ncols=True)
     step = start_step
     evaluator = None
-    # A wall-clock budget for this command (0 = none): the run stops at the first step past it
-    # as at a boundary (validate, checkpoint) and the next command resumes it.
+    # A wall-clock budget for this command (max_train_seconds from the loop's start) and a deadline
+    # (train_until, Unix time: several runs of one pipeline stop together, so what follows them
+    # fits the pipeline's budget); 0 = none. The run stops at the first step past the earlier one,
+    # as at a boundary (validate, checkpoint), and the next command resumes it.
     time_limit = float(config.get("max_train_seconds", 0) or 0)
-    # An absolute deadline (Unix time, 0 = none) ends the command the same way: several runs of one
-    # pipeline stop together, so what follows them (evaluation) fits the pipeline's own budget.
     deadline = float(config.get("train_until", 0) or 0)
     # A file named STOP in the workdir ends the command the same way, at the next step (for a run
     # whose time is cut short from outside: it still validates, checkpoints and returns).
@@ -398,6 +398,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     next_stop_check = t_loop  # the file is looked for at most once a second, not at every step
     timing["wait_s"] = t_loop - t_wait
     timing["setup_s"] = t_wait - t_start - timing["data_s"]
+    limits = [(t_loop + time_limit, f"max_train_seconds={time_limit:g} reached")] if time_limit > 0 else []
+    if deadline > 0:
+        limits.append((deadline, f"train_until={deadline:.0f} ({time.strftime('%H:%M:%S', time.localtime(deadline))}) reached"))
+    stop_at, stop_why = min(limits, default=(float("inf"), ""))
     stopped_early = False
     try:
         while step < num_steps:
@@ -420,9 +424,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if step < num_steps and now >= next_stop_check:
                 next_stop_check = now + 1.0
                 stop_asked = stop_file.exists()
-            past_limit = time_limit > 0 and now - t_loop >= time_limit
-            past_deadline = deadline > 0 and now >= deadline
-            stopped_early = stop_asked or (step < num_steps and (past_limit or past_deadline))
+            stopped_early = stop_asked or (step < num_steps and now >= stop_at)
             boundary = step == num_steps or stopped_early
             do_val = val_every > 0 and (step % val_every == 0 or boundary)
             do_ckpt = (ckpt_every > 0 and step % ckpt_every == 0) or boundary
@@ -445,13 +447,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 save_latest(step)
                 last_saved = step
             if stopped_early:
+                why = stop_why
                 if stop_asked:
                     why = f"{stop_file} found (now removed)"
-                elif past_limit:
-                    why = f"max_train_seconds={time_limit:g} reached"
-                else:
-                    why = f"train_until={deadline:.0f} ({time.strftime('%H:%M:%S', time.localtime(deadline))}) reached"
-                if stop_asked:
                     stop_file.unlink(missing_ok=True)
                 print(f"stopping at step {step} of {num_steps}: {why}; "
                       f"the same command resumes from {workdir / 'checkpoints'}", flush=True)
