@@ -154,14 +154,17 @@ def markdown(results: dict) -> str:
             val = t.get("validation_s", 0.0)
             rest = max(t.get("loop_s", 0.0) - first - val, 0.0)
             ev = r.get("eval_seed_wall_time_s") or []
-            rows.append(f"| {task} | {method} | {t.get('setup_s', 0.0):.0f} | {t.get('wait_s', 0.0):.0f} | "
+            setup = f"{t.get('setup_s', 0.0):.0f}"
+            if "setup_state_s" in t:
+                setup += f" ({t['setup_state_s']:.0f} / {t.get('setup_input_s', 0.0):.0f})"
+            rows.append(f"| {task} | {method} | {setup} | {t.get('wait_s', 0.0):.0f} | "
                         f"{first:.0f} | {val:.0f} | {rest:.0f} | "
                         f"{t.get('finish_s', 0.0):.0f} | "
                         f"{ev[0] if ev else 0.0:.0f} | {sum(ev[1:]):.0f} |")
     if rows:
         lines += ["", "Where the training and evaluation time went (s; the last command's run, compiles included "
                   "where named):", "",
-                  "| task | method | train setup | wait for the first run's compile | first step (compile) | "
+                  "| task | method | train setup (initial state / data) | wait for the first run's compile | first step (compile) | "
                   "validation | other steps and checkpoints | final checkpoint writes | eval, first seed (compile) | "
                   "eval, other seeds |",
                   "|---|---|---|---|---|---|---|---|---|---|", *rows]

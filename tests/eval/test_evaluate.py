@@ -333,6 +333,21 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
+def test_reproduce_markdown_timing_table():
+    # reproduce.md's timing table: the loop's parts (first step, validation, the rest), the setup's two
+    # parts where the run recorded them, and the first evaluation seed apart from the others.
+    from bench import reproduce
+
+    timing = dict(data_s=0.0, setup_s=92.0, wait_s=272.0, first_step_s=150.0, first_validation_s=20.0,
+                  validation_s=33.0, loop_s=710.0, finish_s=3.0)
+    run = dict(seeds=3, steps=3712, stages={"Insert": dict(mean=31.7, std=11.9, per_seed=[48.0, 20.0, 27.0])},
+               train_timing_s=timing, eval_seed_wall_time_s=[94.0, 7.0, 4.0])
+    results = dict(machine={}, settings={}, tasks={"insertion": {"wavelet": run}}, wall_time_s={}, commands=[])
+    assert "| insertion | wavelet | 92 | 272 | 150 | 33 | 527 | 3 | 94 | 11 |" in reproduce.markdown(results)
+    timing.update(setup_state_s=60.4, setup_input_s=12.2)
+    assert "| insertion | wavelet | 92 (60 / 12) | 272 | 150 | 33 | 527 | 3 | 94 | 11 |" in reproduce.markdown(results)
+
+
 def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys):
     # bench/reproduce.py --jobs: each phase runs in its own process; a run of a policy whose first
     # run has not finished its first step waits before its own (the compile gate): started early

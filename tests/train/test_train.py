@@ -61,8 +61,9 @@ def test_run_outputs_and_resume(run_s2, data_dir):
     assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
     # Where the time went: the parts lie inside the wall time, the first step and validation inside the loop.
     t = summary["timing_s"]
-    assert set(t) == {"data_s", "setup_s", "wait_s", "first_step_s", "first_validation_s", "validation_s", "loop_s",
-                      "finish_s"}
+    assert set(t) == {"data_s", "setup_s", "setup_input_s", "setup_state_s", "wait_s", "first_step_s",
+                      "first_validation_s", "validation_s", "loop_s", "finish_s"}
+    assert t["setup_input_s"] + t["setup_state_s"] <= t["setup_s"]
     assert all(v >= 0 for v in t.values()) and t["wait_s"] < 0.1  # no before_first_step: no wait
     assert t["data_s"] + t["setup_s"] + t["wait_s"] + t["loop_s"] + t["finish_s"] <= summary["wall_time_s"] + 1e-6
     assert t["first_step_s"] + t["validation_s"] <= t["loop_s"] and t["first_validation_s"] <= t["validation_s"]

@@ -258,6 +258,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # ---- input -----------------------------------------------------------------------------------
     on_device = config.data.get("loader", "grain") == "device"
     nproc, pid = jax.process_count(), jax.process_index()
+    t_input = time.time()
     if on_device:
         arrays = data_memory.load_arrays(data_dir, cameras, "train", **loader_kwargs(config))
         arrays = jax.device_put(arrays, layout.replicated)
@@ -269,8 +270,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             num_workers=int(config.data.num_workers), shard=(pid, nproc) if nproc > 1 else None,
             **loader_kwargs(config),
         )
+    timing["setup_input_s"] = time.time() - t_input  # episodes read (and put on the device), or the loader made
 
     # ---- resume or start -------------------------------------------------------------------
+    t_state = time.time()
     mngr = ckpt.latest_manager(workdir, keep=int(config.keep_checkpoints))
     best_mngr = ckpt.best_manager(workdir)
     if mngr.all_steps():
@@ -281,6 +284,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         state = fresh_state()
     start_step = int(step0)
     state = ft.begin(state, start_step, pdef, tx)
+    jax.block_until_ready(state)
+    timing["setup_state_s"] = time.time() - t_state  # the initial state (its compile included) or the restore
 
     # ---- compiled steps --------------------------------------------------------------------
     one_step = make_train_step(pdef, tx, stats, nan_at_step=int(config.get("debug_nan_at_step", -1)))
