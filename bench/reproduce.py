@@ -164,8 +164,8 @@ def markdown(results: dict) -> str:
     if rows:
         lines += ["", "Where the training and evaluation time went (s; the last command's run, compiles included "
                   "where named):", "",
-                  "| task | method | train setup (initial state / data) | wait for the first run's compile | first step (compile) | "
-                  "validation | other steps and checkpoints | final checkpoint writes | eval, first seed (compile) | "
+                  "| task | method | train setup (initial state / data) | wait for the first run's compile | "
+                  "first step (compile) | validation | other steps and checkpoints | final checkpoint writes | eval, first seed (compile) | "
                   "eval, other seeds |",
                   "|---|---|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"
