@@ -165,8 +165,8 @@ def markdown(results: dict) -> str:
         lines += ["", "Where the training and evaluation time went (s; the last command's run, compiles included "
                   "where named):", "",
                   "| task | method | train setup (initial state / data) | wait for the first run's compile | "
-                  "first step (compile) | validation | other steps and checkpoints | final checkpoint writes | eval, first seed (compile) | "
-                  "eval, other seeds |",
+                  "first step (compile) | validation | other steps and checkpoints | final checkpoint writes | "
+                  "eval, first seed (compile) | eval, other seeds |",
                   "|---|---|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"
 
@@ -284,7 +284,7 @@ def run_jobs(specs: list[dict], jobs: int, out: Path, on_done, launch=None, env=
                     print(f"[{stamp()}] started {name} (log: {out / 'logs' / (name + '.log')}){how}", flush=True)
             for spec in queue:
                 lead = leaders.get(spec.get("group"))
-                if lead in running and spec["name"] not in waiting:
+                if lead in running and not ready_file(lead).exists() and spec["name"] not in waiting:
                     waiting.add(spec["name"])
                     print(f"[{stamp()}] {spec['name']} waits for a free slot, then for {lead}'s first train step",
                           flush=True)

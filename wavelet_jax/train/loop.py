@@ -211,8 +211,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     data_dir = ensure_dataset(config)
     # Where a command's time goes (summary.json "timing_s"): data (recorded here if missing),
     # setup (model, optimizer, initial or restored state, data to the device), the wait in
-    # before_first_step, the first step
-    # (its compile included), validation, the step loop in all, and finishing (checkpoint writes).
+    # before_first_step, the first step (its compile included), validation, the step loop in all,
+    # and finishing (checkpoint writes).
     timing = {"data_s": time.time() - t_start}
     train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
     stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
@@ -405,7 +405,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     timing["setup_s"] = t_wait - t_start - timing["data_s"]
     limits = [(t_loop + time_limit, f"max_train_seconds={time_limit:g} reached")] if time_limit > 0 else []
     if deadline > 0:
-        limits.append((deadline, f"train_until={deadline:.0f} ({time.strftime('%H:%M:%S', time.localtime(deadline))}) reached"))
+        clock = time.strftime("%H:%M:%S", time.localtime(deadline))
+        limits.append((deadline, f"train_until={deadline:.0f} ({clock}) reached"))
     stop_at, stop_why = min(limits, default=(float("inf"), ""))
     stopped_early = False
     try:
@@ -452,9 +453,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 save_latest(step)
                 last_saved = step
             if stopped_early:
-                why = stop_why
+                why = f"{stop_file} found (now removed)" if stop_asked else stop_why
                 if stop_asked:
-                    why = f"{stop_file} found (now removed)"
                     stop_file.unlink(missing_ok=True)
                 print(f"stopping at step {step} of {num_steps}: {why}; "
                       f"the same command resumes from {workdir / 'checkpoints'}", flush=True)
