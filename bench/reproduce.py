@@ -183,6 +183,51 @@ def record_task(task: str, c0, args) -> dict:
     return {"task": task, "record_s": time.time() - t0, "success_rate": rec.get("success_rate")}
 
 
+class EvalPrecompiler:
+    """Compiles a run's evaluation rollout during its training, in a background thread, so that the
+    evaluation after training loads it from JAX's persistent compilation cache instead of compiling
+    it then (about 80 s of a pipeline's budget per run on one H200, docs/results.md). It waits for
+    the checkpoint the evaluation reads (``best``: the first validation) and never fails the run:
+    an error is reported and the evaluation compiles as it would have."""
+
+    def __init__(self, workdir: Path, args, poll_s: float = 10.0):
+        import threading
+
+        self.workdir, self.args, self.poll_s = workdir, args, poll_s
+        self.stop = threading.Event()
+        self.seconds: float | None = None
+        self.error: str | None = None
+        self.thread = threading.Thread(target=self._run, name="eval-precompile", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        from wavelet_jax.evaluation.evaluate import EvaluationError, precompile_workdir
+
+        while not self.stop.is_set():
+            t0 = time.time()
+            try:
+                precompile_workdir(self.workdir, episodes=self.args.eval_episodes, checkpoint=self.args.checkpoint,
+                                   batch_size=min(self.args.eval_batch, self.args.eval_episodes), video=self.args.video)
+            except EvaluationError:  # no such checkpoint yet (or one replaced while it was read)
+                self.stop.wait(self.poll_s)
+                continue
+            except Exception as e:  # noqa: BLE001 -- reported; the evaluation compiles as without it
+                self.error = f"{type(e).__name__}: {e}"
+                print(f"{self.workdir.name}: compiling the evaluation during training failed ({self.error}); "
+                      "the evaluation compiles it afterwards", flush=True)
+                return
+            self.seconds = time.time() - t0
+            print(f"{self.workdir.name}: evaluation rollout compiled during training in {self.seconds:.0f} s",
+                  flush=True)
+            return
+
+    def finish(self) -> dict:
+        """Stops waiting for a checkpoint; lets a compile in flight end (sooner than compiling anew)."""
+        self.stop.set()
+        self.thread.join()
+        return {"seconds": self.seconds, "error": self.error}
+
+
 def run_method(task: str, method: str, c, args, on_first_step=None, before_first_step=None) -> dict:
     """Trains (or resumes) all seeds of one (task, method) and evaluates each seed."""
     from wavelet_jax.evaluation.evaluate import evaluate_workdir
@@ -190,7 +235,14 @@ def run_method(task: str, method: str, c, args, on_first_step=None, before_first
 
     wd = Path(args.out) / "runs" / f"{task}_{method}"
     t0 = time.time()
-    summary = train_and_evaluate(c, wd, on_first_step=on_first_step, before_first_step=before_first_step)
+    pre = EvalPrecompiler(wd, args) if getattr(args, "precompile_eval", False) else None
+    try:
+        summary = train_and_evaluate(c, wd, on_first_step=on_first_step, before_first_step=before_first_step)
+    except BaseException:
+        if pre is not None:
+            pre.stop.set()  # the error first; a compile in flight ends with the process
+        raise
+    precompiled = pre.finish() if pre is not None else None
     train_s = time.time() - t0
     t0 = time.time()
     ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
@@ -200,7 +252,7 @@ def run_method(task: str, method: str, c, args, on_first_step=None, before_first
         "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],
         "checkpoint_step": ev.get("step"), "stages": ev["table"]["stages"],
         "train_timing_s": summary.get("timing_s"), "eval_seed_wall_time_s": ev.get("seed_wall_time_s"),
-        "workdir": str(wd),
+        "eval_precompile": precompiled, "workdir": str(wd),
     }
     return {"task": task, "method": method, "entry": entry, "train_s": train_s, "eval_s": time.time() - t0}
 
@@ -404,6 +456,11 @@ def main(argv=None) -> int:
                    help="XLA's GPU autotuning (XLA_FLAGS --xla_gpu_autotune_level; 0: none, cuDNN's and "
                         "XLA's heuristics pick the kernels; default: XLA's own, 4). On one H200 the 3-seed "
                         "train step at 120x160 took 212 s to compile at XLA's default (docs/results.md)")
+    p.add_argument("--precompile-eval", choices=("auto", "on", "off"), default="auto",
+                   help="compile each run's evaluation rollout during its training (a background "
+                        "thread, once the evaluated checkpoint exists), so the evaluation loads it from "
+                        "the compilation cache; auto: on where the cache is on and the device is not a "
+                        "CPU (on a 2-core CPU the two compiles would slow each other)")
     p.add_argument("--smoke", action="store_true", help="tiny models and short episodes (a CPU check)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="further config overrides for every run, e.g. --set optim.lr=3e-4")
@@ -450,6 +507,13 @@ def main(argv=None) -> int:
 
         base_env["JAX_COMPILATION_CACHE_DIR"] = cache  # the children's
         jax.config.update("jax_compilation_cache_dir", cache)  # this process's (jax read the variable at import)
+    if args.precompile_eval == "auto":
+        import jax
+
+        args.precompile_eval = "on" if cache != "none" and jax.default_backend() != "cpu" else "off"
+    elif args.precompile_eval == "on" and cache == "none":
+        p.error("--precompile-eval on needs the compilation cache (--compilation-cache is 'none')")
+    args.precompile_eval = args.precompile_eval == "on"
     previous = {}
     if (out / "reproduce.json").exists():
         previous = json.loads((out / "reproduce.json").read_text())

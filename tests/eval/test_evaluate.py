@@ -265,6 +265,81 @@ def test_execution_override_reaches_the_rollout(smoke_workdir, monkeypatch):
     assert seen[-1] == harness.Execution(mode="ensemble", k=0.01)
 
 
+def test_precompile_lowers_the_program_the_evaluation_runs(smoke_workdir, monkeypatch):
+    """``precompile_workdir`` compiles the very program ``evaluate_workdir`` then calls (the same
+    lowered module, hence the same persistent-cache key), for the same arguments; nothing runs."""
+    from wavelet_jax.evaluation import evaluate as ev
+
+    texts = []
+
+    class Stop(Exception):
+        pass
+
+    class Spy:
+        def __init__(self, jitted):
+            self.jitted = jitted
+
+        def lower(self, *args):
+            texts.append(("lower", self.jitted.lower(*args).as_text()))
+            return type("Lowered", (), {"compile": lambda self: "compiled"})()
+
+        def __call__(self, *args):
+            texts.append(("call", self.jitted.lower(*args).as_text()))
+            raise Stop
+
+    real = ev.make_rollout
+    monkeypatch.setattr(ev, "make_rollout", lambda *a, **k: Spy(real(*a, **k)))
+    kw = dict(episodes=5, checkpoint="latest", batch_size=3, video=1)
+    assert ev.precompile_workdir(smoke_workdir, **kw) == "compiled"
+    with pytest.raises(Stop):
+        evaluate_workdir(smoke_workdir, progress=False, **kw)
+    assert [k for k, _ in texts] == ["lower", "call"]
+    assert texts[0][1] == texts[1][1]
+    with pytest.raises(EvaluationError, match="--episodes must be >= 1"):
+        ev.precompile_workdir(smoke_workdir, episodes=0)
+
+
+def test_reproduce_precompiler_waits_for_the_checkpoint_and_never_fails_the_run(tmp_path, monkeypatch, capsys):
+    """bench/reproduce.py's EvalPrecompiler retries while the evaluated checkpoint is missing,
+    stops waiting when training ends, and reports (does not raise) any other error."""
+    from argparse import Namespace
+
+    from bench import reproduce
+    from wavelet_jax.evaluation import evaluate as ev
+
+    args = Namespace(eval_episodes=4, eval_batch=8, checkpoint="best", video=0)
+    calls = []
+    ready = tmp_path / "ready"
+
+    def fake(workdir, **kw):
+        calls.append(kw)
+        if not ready.exists():
+            raise EvaluationError("no best checkpoint yet")
+        return "compiled"
+
+    monkeypatch.setattr(ev, "precompile_workdir", fake)
+    pre = reproduce.EvalPrecompiler(tmp_path, args, poll_s=0.01)
+    while len(calls) < 3:
+        time.sleep(0.01)
+    ready.touch()
+    pre.thread.join(5.0)
+    out = pre.finish()
+    assert out["error"] is None and out["seconds"] is not None and len(calls) >= 4
+    assert calls[0] == dict(episodes=4, checkpoint="best", batch_size=4, video=0)
+    ready.unlink()
+    pre = reproduce.EvalPrecompiler(tmp_path, args, poll_s=0.01)  # training ends first
+    assert pre.finish() == {"seconds": None, "error": None}
+
+    def broken(workdir, **kw):
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(ev, "precompile_workdir", broken)
+    pre = reproduce.EvalPrecompiler(tmp_path, args, poll_s=0.01)
+    pre.thread.join(5.0)  # it ends by itself, at the first error
+    assert pre.finish() == {"seconds": None, "error": "RuntimeError: out of memory"}
+    assert "the evaluation compiles it afterwards" in capsys.readouterr().out
+
+
 def test_parse_occlusion_accepts_good_ranges():
     assert parse_occlusion("0.06:0.10") == (0.06, 0.10)
     assert parse_occlusion("0.05") == (0.05, 0.05)

@@ -22,7 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from wavelet_jax.evaluation import report
-from wavelet_jax.evaluation.harness import Execution, PolicyController, make_rollout, run_episodes
+from wavelet_jax.evaluation.harness import Execution, PolicyController, episode_keys, make_rollout, run_episodes
 
 __all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep", "parse_occlusion", "execution_of",
            "parse_execution", "execution_tag"]
@@ -172,6 +172,56 @@ def evaluate_workdir(
     default: the run config's ``eval.execution``); an override writes to ``eval/<checkpoint>_<tag>``
     unless ``out`` is given. Raises ``EvaluationError`` for bad input before any simulation.
     """
+    p = _prepare(workdir, episodes=episodes, seeds=seeds, checkpoint=checkpoint, table_color=table_color,
+                 wpm_occlusion=wpm_occlusion, video=video, batch_size=batch_size, task=task, cameras=cameras,
+                 eval_seed=eval_seed, episode_length=episode_length, execution=execution)
+    workdir, config, pol, env = p["workdir"], p["config"], p["pol"], p["env"]
+    per_seed, frames, curves, t0 = [], None, None, time.time()
+    bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
+    seed_wall = []
+    for i, seed in enumerate(pol.seeds):
+        t_seed = time.time()
+        res = run_episodes(p["rollout"], pol.seed_variables(i), episodes, p["batch_size"], p["eval_seed"], progress=bar)
+        seed_wall.append(time.time() - t_seed)  # the first seed's includes compiling the rollout
+        per_seed.append(res["stages"])
+        if i == 0 and video:
+            frames = res.get("frames")
+            curves = res.get("stage_curve")
+    bar.close()
+    table = report.stage_table(per_seed, env.stage_names)
+    title = f"{config.policy} / {config.task} ({pol.source} checkpoint, step {pol.step})"
+    occlusion, override = p["occlusion"], p["override"]
+    extra = {
+        "workdir": str(workdir), "task": config.task, "method": config.policy, "seeds": pol.seeds,
+        "checkpoint": pol.source, "step": pol.step, "episodes": episodes, "eval_seed": p["eval_seed"],
+        "execution": p["execution"].__dict__, "table_color": table_color or config.env.get("table_color", "default"),
+        "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
+        "seed_wall_time_s": seed_wall, "device": jax.devices()[0].device_kind,
+    }
+    if out is None:
+        out = workdir / "eval" / (pol.source if override is None else f"{pol.source}_{execution_tag(override)}")
+    out = Path(out)
+    return _write_outputs(out, title, table, extra, frames, curves, env.stage_names,
+                          fps=int(round(1.0 / env.control_dt)))
+
+
+def precompile_workdir(workdir: str | os.PathLike, *, episodes: int = 100, checkpoint: str | int = "best",
+                       video: int = 0, batch_size: int | None = None, **kwargs):
+    """Compiles the rollout that ``evaluate_workdir`` with the same arguments will run, without
+    running it; returns the compiled program. With JAX's persistent compilation cache on, the
+    evaluation itself then loads the program from the cache instead of compiling it, so a caller
+    can compile during training (``bench/reproduce.py`` does, on accelerators). The workdir needs a
+    ``checkpoint`` to read (the parameters' shapes and layout are those of the real evaluation)."""
+    # All the seeds, as the evaluation loads them: the parameters of seed 0 then are the same slice
+    # of the same arrays, so the program and its cache key are the same.
+    p = _prepare(workdir, episodes=episodes, checkpoint=checkpoint, video=video, batch_size=batch_size, **kwargs)
+    keys = episode_keys(p["eval_seed"], p["batch_size"])
+    return p["rollout"].lower(p["pol"].seed_variables(0), keys).compile()
+
+
+def _prepare(workdir, *, episodes, seeds="all", checkpoint="best", table_color=None, wpm_occlusion=None, video=0,
+             batch_size=None, task=None, cameras=None, eval_seed=None, episode_length=None, execution=None) -> dict:
+    """Checks the arguments, loads the policy and builds the env and the jitted rollout of an evaluation."""
     from wavelet_jax.train import checkpoint as ckpt
 
     _check_color(table_color)
@@ -214,32 +264,8 @@ def evaluate_workdir(
     bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
     rollout = make_rollout(env, ctrl, run_exec, video_episodes=min(video, bs))
     eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
-    per_seed, frames, curves, t0 = [], None, None, time.time()
-    bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
-    seed_wall = []
-    for i, seed in enumerate(pol.seeds):
-        t_seed = time.time()
-        res = run_episodes(rollout, pol.seed_variables(i), episodes, bs, eval_seed, progress=bar)
-        seed_wall.append(time.time() - t_seed)  # the first seed's includes compiling the rollout
-        per_seed.append(res["stages"])
-        if i == 0 and video:
-            frames = res.get("frames")
-            curves = res.get("stage_curve")
-    bar.close()
-    table = report.stage_table(per_seed, env.stage_names)
-    title = f"{config.policy} / {config.task} ({pol.source} checkpoint, step {pol.step})"
-    extra = {
-        "workdir": str(workdir), "task": config.task, "method": config.policy, "seeds": pol.seeds,
-        "checkpoint": pol.source, "step": pol.step, "episodes": episodes, "eval_seed": eval_seed,
-        "execution": run_exec.__dict__, "table_color": table_color or config.env.get("table_color", "default"),
-        "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
-        "seed_wall_time_s": seed_wall, "device": jax.devices()[0].device_kind,
-    }
-    if out is None:
-        out = workdir / "eval" / (pol.source if override is None else f"{pol.source}_{execution_tag(override)}")
-    out = Path(out)
-    return _write_outputs(out, title, table, extra, frames, curves, env.stage_names,
-                          fps=int(round(1.0 / env.control_dt)))
+    return {"workdir": workdir, "config": config, "pol": pol, "env": env, "rollout": rollout, "batch_size": bs,
+            "eval_seed": eval_seed, "execution": run_exec, "override": override, "occlusion": occlusion}
 
 
 def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), cameras=("top",), video: int = 0,
