@@ -24,8 +24,8 @@ from tqdm.auto import tqdm
 from wavelet_jax.evaluation import report
 from wavelet_jax.evaluation.harness import Execution, PolicyController, episode_keys, make_rollout, run_episodes
 
-__all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep", "parse_occlusion", "execution_of",
-           "parse_execution", "execution_tag"]
+__all__ = ["EvaluationError", "evaluate_workdir", "precompile_workdir", "evaluate_scripted", "sweep",
+           "parse_occlusion", "execution_of", "parse_execution", "execution_tag"]
 
 
 class EvaluationError(ValueError):
