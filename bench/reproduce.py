@@ -398,8 +398,10 @@ def _child(spec_file: str) -> int:
                 while not wait_for.exists():
                     time.sleep(1.0)
 
+        # A run not held back passes no wait, so it may compile its train step ahead (config.compile_ahead).
         part = run_method(task, spec["method"], run_config(task, spec["method"], args), args,
-                          on_first_step=lambda seconds: ready.write_text(f"{seconds}\n"), before_first_step=wait)
+                          on_first_step=lambda seconds: ready.write_text(f"{seconds}\n"),
+                          before_first_step=wait if wait_for is not None else None)
     from wavelet_jax.evaluation.report import write_json
 
     write_json(spec["part"], part)

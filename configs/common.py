@@ -202,6 +202,9 @@ def run_config(task: str) -> ml_collections.ConfigDict:
     # vmap: seeds batched in one program (fast); map: one seed after another inside the step,
     # bit-identical to single-seed runs (vmapped seeds differ from them by float rounding only).
     c.seed_axis = "vmap"
+    # The train step compiled in a thread while the initial state is made (device loader only):
+    # on | off | auto (on where the device is not a CPU).
+    c.compile_ahead = "auto"
     c.distributed = ml_collections.ConfigDict(
         dict(enabled=False, coordinator_address="", num_processes=-1, process_id=-1)
     )

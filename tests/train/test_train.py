@@ -271,6 +271,14 @@ def test_device_loader_passes_a_shared_background_once(tmp_path, monkeypatch):
     cfg = tiny_config(data, num_steps=3, val_every=0, checkpoint_every=3, log_every=1, batch_size=4,
                       **{"optim.eps": 1e-6, "data.loader": "device"})
     train_and_evaluate(cfg, tmp_path / "once")
+    # The train step compiled ahead (a thread, during the initial state's compile) is the same
+    # program: bit-identical parameters.
+    cfg_ahead = tiny_config(data, num_steps=3, val_every=0, checkpoint_every=3, log_every=1, batch_size=4,
+                            compile_ahead="on", **{"optim.eps": 1e-6, "data.loader": "device"})
+    ahead = train_and_evaluate(cfg_ahead, tmp_path / "ahead")
+    assert ahead["timing_s"]["ahead_compile_s"] > 0 and "ahead_wait_s" in ahead["timing_s"]
+    for a, b in zip(_leaves(final_params(tmp_path / "once")), _leaves(final_params(tmp_path / "ahead"))):
+        np.testing.assert_array_equal(a, b)
     # Every episode its own copy: U = 4 episodes, not fewer than the batch, so no index.
     monkeypatch.setattr(memory, "distinct_backgrounds",
                         lambda bg: (bg, np.arange(len(bg), dtype=np.int32)))

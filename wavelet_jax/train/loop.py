@@ -182,6 +182,49 @@ def _init_distributed(config) -> None:
 STOP_FILE = "STOP"  # in a workdir: the running command stops at its next step (validated, checkpointed)
 
 
+def _compile_ahead(config) -> bool:
+    """``config.compile_ahead``: "on", "off" or "auto" (on where the device is not a CPU)."""
+    v = config.get("compile_ahead", "auto")
+    return jax.default_backend() != "cpu" if v == "auto" else v == "on"
+
+
+class _AheadCompile:
+    """``jitted.lower(*args).compile()`` in a background thread. ``call`` runs the first step with
+    the compiled program (the same program as ``jitted``'s: the same lowering) and returns it for
+    the later steps, or ``jitted`` itself where compiling ahead failed or the program does not take
+    the actual arguments (then ``jitted`` compiles as without this)."""
+
+    def __init__(self, jitted, *args):
+        import threading
+
+        self.jitted, self.exe, self.error, self.seconds = jitted, None, None, 0.0
+
+        def run():
+            t0 = time.time()
+            try:
+                self.exe = jitted.lower(*args).compile()
+            except Exception as e:  # noqa: BLE001 -- the first step compiles as without it
+                self.error = f"{type(e).__name__}: {e}"
+            self.seconds = time.time() - t0
+
+        self.thread = threading.Thread(target=run, name="train-step-compile", daemon=True)
+        self.thread.start()
+
+    def call(self, state, *args, timing=None):
+        t0 = time.time()
+        self.thread.join()
+        if timing is not None:
+            timing["ahead_compile_s"] = self.seconds
+            timing["ahead_wait_s"] = time.time() - t0  # of the first step, waiting for that compile
+        if self.exe is not None:
+            try:
+                return (*self.exe(state, *args), self.exe)
+            except (TypeError, ValueError) as e:  # arguments unlike the abstract ones: checked before running
+                self.error = f"{type(e).__name__}: {e}"
+        log.warning("compiling the train step ahead failed (%s); compiling it now", self.error)
+        return (*self.jitted(state, *args), self.jitted)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
                        on_first_step: Callable[[float], None] | None = None,
                        before_first_step: Callable[[], None] | None = None) -> dict:
@@ -272,21 +315,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         )
     timing["setup_input_s"] = time.time() - t_input  # episodes read (and put on the device), or the loader made
 
-    # ---- resume or start -------------------------------------------------------------------
-    t_state = time.time()
-    mngr = ckpt.latest_manager(workdir, keep=int(config.keep_checkpoints))
-    best_mngr = ckpt.best_manager(workdir)
-    if mngr.all_steps():
-        step0, state, _ = ckpt.restore_latest(mngr, abstract_state, data_iter)
-        print(f"resuming {workdir} from step {step0}", flush=True)
-    else:
-        step0 = 0
-        state = fresh_state()
-    start_step = int(step0)
-    state = ft.begin(state, start_step, pdef, tx)
-    jax.block_until_ready(state)
-    timing["setup_state_s"] = time.time() - t_state  # the initial state (its compile included) or the restore
-
     # ---- compiled steps --------------------------------------------------------------------
     one_step = make_train_step(pdef, tx, stats, nan_at_step=int(config.get("debug_nan_at_step", -1)))
     seeds_step = over_seeds(one_step, layout, config.get("seed_axis", "vmap"))
@@ -304,6 +332,30 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                              out_shardings=(state_sharding, None), donate_argnums=0)
     eval_step = jax.jit(over_seeds_eval(make_eval_step(pdef, stats), layout, config.get("seed_axis", "vmap")))
     best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
+
+    # The train step compiled ahead, in a thread, while the initial state is made or restored (its
+    # own compile) and before the first step: the two compiles overlap instead of following each
+    # other. Not for a run that waits in before_first_step (it compiles after the wait, e.g. to
+    # take another run's autotuning from the cache); with the device loader only (the grain
+    # loader's first batch is not at hand before the loop).
+    ahead = None
+    if on_device and before_first_step is None and _compile_ahead(config):
+        ahead = _AheadCompile(train_step, abstract_state, data_keys, arrays)
+
+    # ---- resume or start -------------------------------------------------------------------
+    t_state = time.time()
+    mngr = ckpt.latest_manager(workdir, keep=int(config.keep_checkpoints))
+    best_mngr = ckpt.best_manager(workdir)
+    if mngr.all_steps():
+        step0, state, _ = ckpt.restore_latest(mngr, abstract_state, data_iter)
+        print(f"resuming {workdir} from step {step0}", flush=True)
+    else:
+        step0 = 0
+        state = fresh_state()
+    start_step = int(step0)
+    state = ft.begin(state, start_step, pdef, tx)
+    jax.block_until_ready(state)
+    timing["setup_state_s"] = time.time() - t_state  # the initial state (its compile included) or the restore
 
     writer = MetricsWriter(workdir, start_step)
     num_steps = int(config.num_steps)
@@ -411,7 +463,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     stopped_early = False
     try:
         while step < num_steps:
-            if on_device:
+            if on_device and ahead is not None:  # the compiled program serves every later step too
+                state, m, train_step = ahead.call(state, data_keys, arrays, timing=timing)
+                ahead = None
+            elif on_device:
                 state, m = train_step(state, data_keys, arrays)
             else:
                 state, m = train_step(state, layout.put_batch(next(data_iter)))
