@@ -258,7 +258,7 @@ def test_data_parallel_on_four_fake_devices_equals_one(data_dir, tmp_path):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-def test_device_loader_passes_a_shared_background_once(tmp_path, monkeypatch):
+def test_device_loader_passes_a_shared_background_once(tmp_path, monkeypatch, caplog):
     # The device loader on a dataset with one background for every episode: batches carry it once,
     # with a per-sample index. Training matches a run whose batches repeat it per sample.
     from wavelet_jax.data import memory
@@ -268,17 +268,23 @@ def test_device_loader_passes_a_shared_background_once(tmp_path, monkeypatch):
     assert arrays["background_unique"].shape[0] == 1
     batch = memory.gather_samples(arrays, np.array([0, 1, 2, 3]), np.zeros(4, np.int32), 2)
     assert batch["background"].shape[0] == 1 and batch["background_index"].tolist() == [0, 0, 0, 0]
-    cfg = tiny_config(data, num_steps=3, val_every=0, checkpoint_every=3, log_every=1, batch_size=4,
-                      **{"optim.eps": 1e-6, "data.loader": "device"})
+    cfg = tiny_config(data, num_steps=3, val_every=3, checkpoint_every=3, log_every=1, batch_size=4,
+                      compile_ahead="off", **{"optim.eps": 1e-6, "data.loader": "device"})
     train_and_evaluate(cfg, tmp_path / "once")
-    # The train step compiled ahead (a thread, during the initial state's compile) is the same
-    # program: bit-identical parameters.
-    cfg_ahead = tiny_config(data, num_steps=3, val_every=0, checkpoint_every=3, log_every=1, batch_size=4,
-                            compile_ahead="on", **{"optim.eps": 1e-6, "data.loader": "device"})
-    ahead = train_and_evaluate(cfg_ahead, tmp_path / "ahead")
-    assert ahead["timing_s"]["ahead_compile_s"] > 0 and "ahead_wait_s" in ahead["timing_s"]
+    # The train and validation steps compiled ahead (a thread, during the initial state's compile)
+    # are the same programs: bit-identical parameters and validation loss.
+    cfg_ahead = cfg.copy_and_resolve_references()
+    cfg_ahead.compile_ahead = "on"
+    with caplog.at_level(logging.WARNING, logger="wavelet_jax.train.loop"):
+        timing = train_and_evaluate(cfg_ahead, tmp_path / "ahead")["timing_s"]
+    assert "ahead failed" not in caplog.text  # both programs took the actual arguments
+    assert timing["ahead_train_compile_s"] > 0 and timing["ahead_val_compile_s"] > 0
+    assert "ahead_train_wait_s" in timing and "ahead_val_wait_s" in timing
     for a, b in zip(_leaves(final_params(tmp_path / "once")), _leaves(final_params(tmp_path / "ahead"))):
         np.testing.assert_array_equal(a, b)
+    val = [[r["l1"] for r in map(json.loads, (tmp_path / w / "metrics.jsonl").read_text().splitlines())
+            if r["split"] == "val"] for w in ("once", "ahead")]
+    assert len(val[0]) == 1 and val[0] == val[1]
     # Every episode its own copy: U = 4 episodes, not fewer than the batch, so no index.
     monkeypatch.setattr(memory, "distinct_backgrounds",
                         lambda bg: (bg, np.arange(len(bg), dtype=np.int32)))

@@ -189,41 +189,46 @@ def _compile_ahead(config) -> bool:
 
 
 class _AheadCompile:
-    """``jitted.lower(*args).compile()`` in a background thread. ``call`` runs the first step with
-    the compiled program (the same program as ``jitted``'s: the same lowering) and returns it for
-    the later steps, or ``jitted`` itself where compiling ahead failed or the program does not take
-    the actual arguments (then ``jitted`` compiles as without this)."""
+    """Compiles jitted functions in a background thread, one after another: ``jobs`` is a list of
+    ``(name, jitted, args_fn)``, each compiled as ``jitted.lower(*args_fn()).compile()``.
+    ``call(name, jitted, *args)`` waits for that one program only, runs it and returns its output
+    with the function to use for the later calls: the compiled program (the same lowering as
+    ``jitted``'s, so the same program), or ``jitted`` itself where compiling ahead failed or the
+    program does not take the actual arguments (then ``jitted`` compiles as without this)."""
 
-    def __init__(self, jitted, *args):
+    def __init__(self, jobs):
         import threading
 
-        self.jitted, self.exe, self.error, self.seconds = jitted, None, None, 0.0
+        self.exes, self.errors, self.seconds = {}, {}, {}
+        self.done = {name: threading.Event() for name, _, _ in jobs}
 
         def run():
-            t0 = time.time()
-            try:
-                self.exe = jitted.lower(*args).compile()
-            except Exception as e:  # noqa: BLE001 -- the first step compiles as without it
-                self.error = f"{type(e).__name__}: {e}"
-            self.seconds = time.time() - t0
+            for name, jitted, args_fn in jobs:
+                t0 = time.time()
+                try:
+                    self.exes[name] = jitted.lower(*args_fn()).compile()
+                except Exception as e:  # noqa: BLE001 -- that program compiles as without this
+                    self.errors[name] = f"{type(e).__name__}: {e}"
+                self.seconds[name] = time.time() - t0
+                self.done[name].set()
 
-        self.thread = threading.Thread(target=run, name="train-step-compile", daemon=True)
+        self.thread = threading.Thread(target=run, name="ahead-compile", daemon=True)
         self.thread.start()
 
-    def call(self, state, *args, timing=None):
+    def call(self, name, jitted, *args, timing=None):
         t0 = time.time()
-        self.thread.join()
+        self.done[name].wait()
         if timing is not None:
-            timing["ahead_compile_s"] = self.seconds
-            timing["ahead_wait_s"] = time.time() - t0  # of the first step, waiting for that compile
-        if self.exe is not None:
+            timing[f"ahead_{name}_compile_s"] = self.seconds[name]
+            timing[f"ahead_{name}_wait_s"] = time.time() - t0  # of its first call, waiting for that compile
+        exe = self.exes.get(name)
+        if exe is not None:
             try:
-                return (*self.exe(state, *args), self.exe)
+                return exe(*args), exe
             except (TypeError, ValueError) as e:  # arguments unlike the abstract ones: checked before running
-                self.error = f"{type(e).__name__}: {e}"
-        log.warning("compiling the train step ahead failed (%s); compiling it now", self.error)
-        return (*self.jitted(state, *args), self.jitted)
-
+                self.errors[name] = f"{type(e).__name__}: {e}"
+        log.warning("compiling the %s program ahead failed (%s); compiling it now", name, self.errors.get(name))
+        return jitted(*args), jitted
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
                        on_first_step: Callable[[float], None] | None = None,
@@ -333,14 +338,28 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     eval_step = jax.jit(over_seeds_eval(make_eval_step(pdef, stats), layout, config.get("seed_axis", "vmap")))
     best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
 
-    # The train step compiled ahead, in a thread, while the initial state is made or restored (its
-    # own compile) and before the first step: the two compiles overlap instead of following each
-    # other. Not for a run that waits in before_first_step (it compiles after the wait, e.g. to
-    # take another run's autotuning from the cache); with the device loader only (the grain
-    # loader's first batch is not at hand before the loop).
-    ahead = None
-    if on_device and before_first_step is None and _compile_ahead(config):
-        ahead = _AheadCompile(train_step, abstract_state, data_keys, arrays)
+    # The train step, then the validation step, compiled ahead in a thread while the initial state
+    # is made or restored (its own compile) and the first steps run: the compiles overlap instead of
+    # following each other. Not for a run that waits in before_first_step (it compiles after the
+    # wait, e.g. to take another run's autotuning from the cache). The train step with the device
+    # loader only (the grain loader's first batch is not at hand before the loop); the validation
+    # step's batch layout is read from the first validation batch.
+    ahead, ahead_names = None, set()
+    if before_first_step is None and _compile_ahead(config):
+        jobs = []
+        if on_device:
+            jobs.append(("train", train_step, lambda: (abstract_state, data_keys, arrays)))
+        if int(config.val_every) > 0:
+            def val_args():
+                vb = next(iter(pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))))
+                put = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+                    np.shape(x), jax.dtypes.canonicalize_dtype(np.asarray(x).dtype), sharding=layout.replicated), vb)
+                return abstract_state, put
+
+            jobs.append(("val", eval_step, val_args))
+        if jobs:
+            ahead = _AheadCompile(jobs)
+            ahead_names = {name for name, _, _ in jobs}
 
     # ---- resume or start -------------------------------------------------------------------
     t_state = time.time()
@@ -377,7 +396,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         mngr.save(step, args=ocp.args.Composite(**items), force=True)
 
     def validate(step):
-        nonlocal state
+        nonlocal state, eval_step
         t_val = time.time()
         val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
         l1_sum = np.zeros(S)
@@ -386,7 +405,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         for i, vb in enumerate(val_ds):
             if limit and i >= limit:
                 break
-            out = _host(eval_step(state, jax.device_put(vb, layout.replicated)))
+            vb = jax.device_put(vb, layout.replicated)
+            if "val" in ahead_names:  # the program compiled ahead serves every later validation too
+                ahead_names.discard("val")
+                out, eval_step = ahead.call("val", eval_step, state, vb, timing=timing)
+            else:
+                out = eval_step(state, vb)
+            out = _host(out)
             l1_sum += out["l1_sum"]
             count += out["count"]
         if not count.any():
@@ -463,9 +488,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     stopped_early = False
     try:
         while step < num_steps:
-            if on_device and ahead is not None:  # the compiled program serves every later step too
-                state, m, train_step = ahead.call(state, data_keys, arrays, timing=timing)
-                ahead = None
+            if "train" in ahead_names:  # the compiled program serves every later step too
+                ahead_names.discard("train")
+                (state, m), train_step = ahead.call("train", train_step, state, data_keys, arrays, timing=timing)
             elif on_device:
                 state, m = train_step(state, data_keys, arrays)
             else:
