@@ -230,6 +230,7 @@ class _AheadCompile:
         log.warning("compiling the %s program ahead failed (%s); compiling it now", name, self.errors.get(name))
         return jitted(*args), jitted
 
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike,
                        on_first_step: Callable[[float], None] | None = None,
                        before_first_step: Callable[[], None] | None = None) -> dict:
