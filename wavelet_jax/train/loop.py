@@ -225,7 +225,9 @@ class _AheadCompile:
         if exe is not None:
             try:
                 return exe(*args), exe
-            except (TypeError, ValueError) as e:  # arguments unlike the abstract ones: checked before running
+            except Exception as e:  # arguments unlike the abstract ones are refused before running
+                if any(x.is_deleted() for x in jax.tree.leaves(args) if isinstance(x, jax.Array)):
+                    raise  # it ran (the state was donated): a failure of the step itself
                 self.errors[name] = f"{type(e).__name__}: {e}"
         log.warning("compiling the %s program ahead failed (%s); compiling it now", name, self.errors.get(name))
         return jitted(*args), jitted
