@@ -157,8 +157,11 @@ def markdown(results: dict) -> str:
             setup = f"{t.get('setup_s', 0.0):.0f}"
             if "setup_state_s" in t:
                 setup += f" ({t['setup_state_s']:.0f} / {t.get('setup_input_s', 0.0):.0f})"
+            first_cell = f"{first:.0f}"
+            if "ahead_train_compile_s" in t:  # compiled in a thread during setup (config.compile_ahead)
+                first_cell += f" (compiled ahead in {t['ahead_train_compile_s']:.0f})"
             rows.append(f"| {task} | {method} | {setup} | {t.get('wait_s', 0.0):.0f} | "
-                        f"{first:.0f} | {val:.0f} | {rest:.0f} | "
+                        f"{first_cell} | {val:.0f} | {rest:.0f} | "
                         f"{t.get('finish_s', 0.0):.0f} | "
                         f"{ev[0] if ev else 0.0:.0f} | {sum(ev[1:]):.0f} |")
     if rows:

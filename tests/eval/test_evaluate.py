@@ -421,6 +421,9 @@ def test_reproduce_markdown_timing_table():
     assert "| insertion | wavelet | 92 | 272 | 150 | 33 | 527 | 3 | 94 | 11 |" in reproduce.markdown(results)
     timing.update(setup_state_s=60.4, setup_input_s=12.2)
     assert "| insertion | wavelet | 92 (60 / 12) | 272 | 150 | 33 | 527 | 3 | 94 | 11 |" in reproduce.markdown(results)
+    timing.update(ahead_train_compile_s=141.6, ahead_train_wait_s=80.0)
+    row = "| insertion | wavelet | 92 (60 / 12) | 272 | 150 (compiled ahead in 142) | 33 | 527 | 3 | 94 | 11 |"
+    assert row in reproduce.markdown(results)
 
 
 def test_reproduce_jobs_merge_results_and_report_failures(tmp_path, capsys):

@@ -201,6 +201,7 @@ class _AheadCompile:
 
         self.exes, self.errors, self.seconds = {}, {}, {}
         self.done = {name: threading.Event() for name, _, _ in jobs}
+        self.pending = set(self.done)  # the programs not called yet
 
         def run():
             for name, jitted, args_fn in jobs:
@@ -216,6 +217,7 @@ class _AheadCompile:
         self.thread.start()
 
     def call(self, name, jitted, *args, timing=None):
+        self.pending.discard(name)
         t0 = time.time()
         self.done[name].wait()
         if timing is not None:
@@ -347,7 +349,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     # wait, e.g. to take another run's autotuning from the cache). The train step with the device
     # loader only (the grain loader's first batch is not at hand before the loop); the validation
     # step's batch layout is read from the first validation batch.
-    ahead, ahead_names = None, set()
+    ahead = None
     if before_first_step is None and _compile_ahead(config):
         jobs = []
         if on_device:
@@ -362,7 +364,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             jobs.append(("val", eval_step, val_args))
         if jobs:
             ahead = _AheadCompile(jobs)
-            ahead_names = {name for name, _, _ in jobs}
 
     # ---- resume or start -------------------------------------------------------------------
     t_state = time.time()
@@ -409,8 +410,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if limit and i >= limit:
                 break
             vb = jax.device_put(vb, layout.replicated)
-            if "val" in ahead_names:  # the program compiled ahead serves every later validation too
-                ahead_names.discard("val")
+            if ahead is not None and "val" in ahead.pending:  # it serves every later validation too
                 out, eval_step = ahead.call("val", eval_step, state, vb, timing=timing)
             else:
                 out = eval_step(state, vb)
@@ -491,8 +491,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     stopped_early = False
     try:
         while step < num_steps:
-            if "train" in ahead_names:  # the compiled program serves every later step too
-                ahead_names.discard("train")
+            if ahead is not None and "train" in ahead.pending:  # it serves every later step too
                 (state, m), train_step = ahead.call("train", train_step, state, data_keys, arrays, timing=timing)
             elif on_device:
                 state, m = train_step(state, data_keys, arrays)
