@@ -3,6 +3,7 @@ seed-stacked train-step set-up of the training benchmarks."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -37,6 +38,8 @@ def machine() -> dict:
         # Other processes may share a CPU machine; the load average says how much of it this run had.
         "load_average_1m_at_start": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # Set where several benchmark processes shared the accelerator, timing one at a time (timing_turn).
+        "timing_lock": os.environ.get(TIMING_LOCK_ENV) or None,
     }
     try:
         import mujoco
@@ -48,6 +51,35 @@ def machine() -> dict:
     if small_linalg is not None:  # where MJX's Cholesky / triangular solves run unrolled (envs/small_linalg.py)
         info["unrolled_linalg_platforms"] = list(small_linalg.installed())
     return info
+
+
+TIMING_LOCK_ENV = "BENCH_TIMING_LOCK"
+
+
+@contextlib.contextmanager
+def timing_turn(what: str = ""):
+    """Hold the machine's timing turn while timing: with ``BENCH_TIMING_LOCK=FILE`` set, an exclusive
+    ``flock`` on FILE, so benchmark processes that share one accelerator compile side by side but time
+    one at a time (their compiles still overlap the others' timing: compare rows measured this way with
+    that in mind). Yields a dict whose ``wait_s`` says how long the turn took to come; without the
+    variable it does nothing (``wait_s`` 0)."""
+    info = {"wait_s": 0.0}
+    path = os.environ.get(TIMING_LOCK_ENV)
+    if not path:
+        yield info
+        return
+    import fcntl
+
+    t0 = time.perf_counter()
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        info["wait_s"] = time.perf_counter() - t0
+        if info["wait_s"] > 1:
+            print(f"timing turn{' for ' + what if what else ''} came after {info['wait_s']:.0f} s", flush=True)
+        try:
+            yield info
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def time_fn(fn, *, warmup: int = 2, repeats: int = 10, min_time: float = 0.0) -> dict:

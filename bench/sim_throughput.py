@@ -32,7 +32,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import machine, parse_physics, write_result  # noqa: E402
+from bench.common import machine, parse_physics, timing_turn, write_result  # noqa: E402
 from bench.profile_trace import format_summary, profile_calls  # noqa: E402
 
 import jax  # noqa: E402
@@ -89,14 +89,16 @@ def time_fn(fn, args, min_seconds: float, max_iters: int = 1000) -> tuple[float,
     the number of timed calls. On a shared CPU the CPU time is the steadier measure of work (it
     counts all threads, so it exceeds wall time when XLA runs on several cores)."""
     jax.block_until_ready(fn(*args))
-    n, start, cpu_start = 0, time.perf_counter(), time.process_time()
-    while True:
-        # Wait for each call: queuing several long calls at once on the CPU backend was seen to
-        # hang (all XLA threads waiting) with a batch of 64 envs rendering inside the step scan.
-        jax.block_until_ready(fn(*args))
-        n += 1
-        if n >= max_iters or time.perf_counter() - start >= min_seconds:
-            break
+    with timing_turn("a sim row"):
+        jax.block_until_ready(fn(*args))  # warm again: another process may have had the device meanwhile
+        n, start, cpu_start = 0, time.perf_counter(), time.process_time()
+        while True:
+            # Wait for each call: queuing several long calls at once on the CPU backend was seen to
+            # hang (all XLA threads waiting) with a batch of 64 envs rendering inside the step scan.
+            jax.block_until_ready(fn(*args))
+            n += 1
+            if n >= max_iters or time.perf_counter() - start >= min_seconds:
+                break
     return (time.perf_counter() - start) / n, (time.process_time() - cpu_start) / n, n
 
 
@@ -139,8 +141,9 @@ def scene_states(args, batch: int):
 def _profile(args, row: dict, fn, fn_args) -> None:
     """With --profile N: where N more calls of the compiled ``fn`` spend their time, into ``row``."""
     if args.profile:
-        row["profile"] = profile_calls(lambda: jax.block_until_ready(fn(*fn_args)), args.profile,
-                                       hlo_text=fn.as_text())
+        with timing_turn("a sim profile"):
+            row["profile"] = profile_calls(lambda: jax.block_until_ready(fn(*fn_args)), args.profile,
+                                           hlo_text=fn.as_text())
         tqdm.write(format_summary(row["profile"]))
 
 

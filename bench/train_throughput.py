@@ -26,7 +26,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import machine, seed_stacked_train_setup, time_fn, write_result  # noqa: E402
+from bench.common import machine, seed_stacked_train_setup, time_fn, timing_turn, write_result  # noqa: E402
 from bench.profile_trace import format_summary, profile_calls  # noqa: E402
 from wavelet_jax.cli import hw_type  # noqa: E402
 
@@ -58,7 +58,8 @@ def main(argv=None) -> int:
     p.add_argument("--image", type=hw_type(), default="480x640", help="HxW of the camera image")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--cameras", type=int, default=1)
-    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--dtypes", default="float32,bfloat16",
+                   help="compute dtypes of the one-seed samples/s rows ('' for none: the seed rows only)")
     p.add_argument("--seeds", default="1,4,10", help="seed counts S for the vmapped-seed timing")
     p.add_argument("--seed-dtype", default="bfloat16", help="compute dtype of the seed timing")
     p.add_argument("--seed-axis", default="vmap", choices=("vmap", "map"),
@@ -136,21 +137,22 @@ def main(argv=None) -> int:
             holder[0], m = step(holder[0], batch)
             jax.block_until_ready(m["loss"])
 
-        t = time_fn(run, warmup=2, repeats=args.repeats)
-        flops = count(lowered, num_seeds)
-        row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
-                   flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
-                   **conv_counts(lowered))
-        if args.profile:
-            keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
-            row["profile"] = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
-            tqdm.write(format_summary(row["profile"]))
+        with timing_turn(f"{dtype} x{num_seeds} seeds") as turn:
+            t = time_fn(run, warmup=2, repeats=args.repeats)
+            flops = count(lowered, num_seeds)
+            row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
+                       flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
+                       timing_turn_wait_s=turn["wait_s"], **conv_counts(lowered))
+            if args.profile:
+                keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
+                row["profile"] = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
+                tqdm.write(format_summary(row["profile"]))
         return row
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,
               "backgrounds": args.backgrounds, "count_only": args.count_only, "dtypes": {}, "seeds": {}}
-    jobs = [("dtype", d, 1) for d in args.dtypes.split(",")] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
+    jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):
         if (dtype, s) not in done:  # one seed in the seed dtype is also that dtype's row: measured once
@@ -171,7 +173,8 @@ def main(argv=None) -> int:
         tf = f"{r['tflops_per_s']:8.2f}" if r.get("tflops_per_s") else f"{'-':>8}"
         print(f"{'1 seed ' + d:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f} {tf}")
     for s, r in result["seeds"].items():
-        print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  x{r.get('cost_vs_one_seed', 1):.2f}")
+        cost = f"x{r['cost_vs_one_seed']:.2f}" if "cost_vs_one_seed" in r else "(no one-seed row)"
+        print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  {cost}")
     write_result(args.out, result)
     return 0
 

@@ -1,0 +1,34 @@
+"""bench.common.timing_turn: benchmark processes sharing one accelerator time one at a time."""
+
+import threading
+import time
+
+from bench.common import TIMING_LOCK_ENV, timing_turn
+
+
+def test_timing_turn_waits_for_the_holder(tmp_path, monkeypatch):
+    monkeypatch.setenv(TIMING_LOCK_ENV, str(tmp_path / "turn.lock"))
+    held, log = threading.Event(), []
+
+    def holder():
+        with timing_turn():
+            held.set()
+            time.sleep(0.5)
+            log.append("holder done")
+
+    t = threading.Thread(target=holder)
+    t.start()
+    held.wait(5)
+    with timing_turn() as turn:  # flock is per open file, so a second open in this process waits too
+        log.append("second in")
+    t.join()
+    assert log == ["holder done", "second in"]
+    assert turn["wait_s"] > 0.3
+
+
+def test_timing_turn_is_free_without_the_variable(monkeypatch):
+    monkeypatch.delenv(TIMING_LOCK_ENV, raising=False)
+    with timing_turn() as turn:
+        with timing_turn() as inner:  # no lock at all: nesting cannot deadlock
+            pass
+    assert turn["wait_s"] == 0 and inner["wait_s"] == 0
