@@ -1,0 +1,94 @@
+#!/usr/bin/env bash
+# The GPU rows that docs/benchmarks.md still lacks, in one machine start: each phase starts its
+# benchmark processes at once, so they compile side by side (XLA compiles on the host's cores), and
+# they time one at a time (BENCH_TIMING_LOCK: bench/common.py's timing_turn holds a file lock around
+# every timed row and profile). A process's compile can still overlap another's timing (the GPU's
+# convolution autotuning runs while compiling): the JSON of each row says the lock was used.
+#
+#   OUT=DIR bash bench/gpu_parallel.sh [sim] [train]      # default: both phases, sim first
+#
+# Past one command's time limit, start it in the background on the warm machine and collect the
+# bundle in later commands:
+#   (OUT=/tmp/gp setsid nohup bash bench/gpu_parallel.sh > /tmp/gp.log 2>&1 &)   # first command
+#   sleep 500; cp /tmp/gp/gpu_parallel.tar.gz "$OUT"/                             # each later one
+#
+# sim:   bench/sim_throughput.py, insertion, 1024 envs (4096 for two variants), 120x160 top camera, for
+#        MJX's solver loop as a while loop or with a fixed trip count (envs/solver_loop.py), XLA's loops as
+#        CUDA-graph command buffers or not, the small linear algebra as library calls or unrolled
+#        (envs/small_linalg.py), and ls_iterations=3.
+# train: bench/train_throughput.py at 480x640, batch 32, bfloat16, one background per step: one seed
+#        (timed, then 3 traced steps: where the time goes), then one seed with frozen BatchNorm; 4 and
+#        10 vmapped seeds (SEEDS=4 for the 4 only: 10 seeds need most of an 80 GB card).
+# Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
+# command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
+# For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
+# (1024,4096) and TRAIN_EXTRA (arguments appended to every train row, e.g. "--tiny --image 64x64").
+set -uo pipefail
+cd "$(dirname "$0")/.."
+: "${OUT:?set OUT to a directory}"
+R="$OUT/results"
+mkdir -p "$R"
+export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
+export BENCH_TIMING_LOCK="$R/timing.lock"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false  # processes share the card's memory as they need it
+LIMIT=${LIMIT:-1500}
+SEEDS=${SEEDS:-4,10}
+SIM_TASK=${SIM_TASK:-insertion}
+SIM_BATCH=${SIM_BATCH:-1024}
+SIM_BATCHES=${SIM_BATCHES:-1024,4096}
+phases=("$@")
+[ ${#phases[@]} -eq 0 ] && phases=(sim train)
+GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n1 | grep -oiE '[A-Z][0-9]{3}' | head -n1 | tr 'A-Z' 'a-z')
+GPU=${GPU:-gpu}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$R/nvidia_smi.txt" 2>&1
+CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+T0=$SECONDS
+
+bundle() { tar -czf "$OUT/gpu_parallel.tar.gz.tmp" -C "$OUT" results && mv "$OUT/gpu_parallel.tar.gz.tmp" "$OUT/gpu_parallel.tar.gz"; }
+( while sleep 20; do bundle; done ) &
+BUNDLER=$!
+trap 'kill $BUNDLER 2>/dev/null; bundle' EXIT
+
+PIDS=()
+job() {  # name command...: run in the background under LIMIT, log to $R/name.log, note the end in $R/progress
+  local name=$1; shift
+  ( timeout --signal=KILL "$LIMIT" "$@" >"$R/$name.log" 2>&1
+    echo "$name rc=$? at $((SECONDS - T0))s" >>"$R/progress" ) &
+  PIDS+=($!)
+}
+sim() {  # name linalg solver-loop xla-flags batches physics
+  local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_LINALG="$2" WAVELET_JAX_SOLVER_LOOP="$3")
+  flags=${flags# }
+  [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")  # never a blank XLA_FLAGS: XLA reads that as a file name
+  job "sim_$1" env "${vars[@]}" \
+    python bench/sim_throughput.py --task "$SIM_TASK" --parts physics,combined --batch "$5" --res 120x160 \
+    --seconds 2 --physics "$6" --out "$R/sim_throughput_${GPU}_parallel_$1.json"
+}
+train() {  # name args...: the train_throughput command line (args without spaces or empty values)
+  local name=$1; shift
+  echo python bench/train_throughput.py --image 480x640 --batch 32 --dtypes bfloat16 --seed-dtype bfloat16 \
+    --backgrounds 1 --repeats 10 "$@" ${TRAIN_EXTRA:-} --out "$R/train_throughput_${GPU}_parallel_$name.json"
+}
+
+for phase in "${phases[@]}"; do
+  case $phase in
+    sim)
+      sim while_library "" while "" "$SIM_BATCH" ""
+      sim fixed_library "" fixed "" "$SIM_BATCH" ""
+      sim fixed_library_cmdbuf "" fixed "$CB" "$SIM_BATCHES" ""
+      sim while_library_cmdbuf "" while "$CB" "$SIM_BATCH" ""
+      sim fixed_unrolled unrolled fixed "" "$SIM_BATCH" ""
+      sim fixed_unrolled_cmdbuf unrolled fixed "$CB" "$SIM_BATCHES" ""
+      sim fixed_unrolled_cmdbuf_ls3 unrolled fixed "$CB" "$SIM_BATCH" ls_iterations=3
+      wait "${PIDS[@]}"; PIDS=() ;;
+    train)
+      for s in ${SEEDS//,/ }; do
+        job "train_seeds$s" $(train "seeds$s" --dtypes= --seeds "$s")
+      done
+      job train_seeds1 bash -c "$(train seeds1_profile --seeds 1 --profile 3) && $(train seeds1_frozen_bn --seeds 1 --variant model.norm=frozen_bn)"
+      wait "${PIDS[@]}"; PIDS=() ;;
+    *) echo "unknown phase $phase (sim, train)"; exit 2 ;;
+  esac
+  echo "phase $phase done at $((SECONDS - T0))s" >>"$R/progress"
+done
+cat "$R/progress"
