@@ -71,7 +71,11 @@ def timing_turn(what: str = ""):
     import fcntl
 
     t0 = time.perf_counter()
-    with open(path, "a") as f:
+    try:
+        f = open(path, "a")
+    except OSError as e:
+        raise SystemExit(f"{TIMING_LOCK_ENV}={path!r}: cannot open the lock file ({e.strerror})") from e
+    with f:
         fcntl.flock(f, fcntl.LOCK_EX)
         info["wait_s"] = time.perf_counter() - t0
         if info["wait_s"] > 1:

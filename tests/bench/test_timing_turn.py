@@ -3,6 +3,8 @@
 import threading
 import time
 
+import pytest
+
 from bench.common import TIMING_LOCK_ENV, timing_turn
 
 
@@ -32,3 +34,11 @@ def test_timing_turn_is_free_without_the_variable(monkeypatch):
         with timing_turn() as inner:  # no lock at all: nesting cannot deadlock
             pass
     assert turn["wait_s"] == 0 and inner["wait_s"] == 0
+
+
+def test_timing_turn_names_a_lock_file_it_cannot_open(tmp_path, monkeypatch):
+    bad = tmp_path / "no_such_dir" / "turn.lock"
+    monkeypatch.setenv(TIMING_LOCK_ENV, str(bad))
+    with pytest.raises(SystemExit, match="BENCH_TIMING_LOCK=.*no_such_dir.*cannot open"):
+        with timing_turn():
+            pass
