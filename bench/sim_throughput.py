@@ -88,9 +88,8 @@ def time_fn(fn, args, min_seconds: float, max_iters: int = 1000) -> tuple[float,
     """Wall seconds and process CPU seconds per call of a compiled fn (after one warm-up call), and
     the number of timed calls. On a shared CPU the CPU time is the steadier measure of work (it
     counts all threads, so it exceeds wall time when XLA runs on several cores)."""
-    jax.block_until_ready(fn(*args))
-    with timing_turn("a sim row"):
-        jax.block_until_ready(fn(*args))  # warm again: another process may have had the device meanwhile
+    with timing_turn("a sim row"):  # the warm-up call too: it is the device's first run of fn
+        jax.block_until_ready(fn(*args))
         n, start, cpu_start = 0, time.perf_counter(), time.process_time()
         while True:
             # Wait for each call: queuing several long calls at once on the CPU backend was seen to

@@ -137,16 +137,19 @@ def main(argv=None) -> int:
             holder[0], m = step(holder[0], batch)
             jax.block_until_ready(m["loss"])
 
-        with timing_turn(f"{dtype} x{num_seeds} seeds") as turn:
+        profile = None
+        with timing_turn(f"{dtype} x{num_seeds} seeds") as turn:  # the device runs only: no host-side counting
             t = time_fn(run, warmup=2, repeats=args.repeats)
-            flops = count(lowered, num_seeds)
-            row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
-                       flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
-                       timing_turn_wait_s=turn["wait_s"], **conv_counts(lowered))
             if args.profile:
                 keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
-                row["profile"] = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
-                tqdm.write(format_summary(row["profile"]))
+                profile = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
+        flops = count(lowered, num_seeds)
+        row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
+                   flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
+                   timing_turn_wait_s=turn["wait_s"], **conv_counts(lowered))
+        if profile is not None:
+            row["profile"] = profile
+            tqdm.write(format_summary(profile))
         return row
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,

@@ -30,15 +30,19 @@ def test_timing_turn_waits_for_the_holder(tmp_path, monkeypatch):
 
 def test_timing_turn_is_free_without_the_variable(monkeypatch):
     monkeypatch.delenv(TIMING_LOCK_ENV, raising=False)
+    ran = []
     with timing_turn() as turn:
         with timing_turn() as inner:  # no lock at all: nesting cannot deadlock
-            pass
+            ran.append("inner")
+    assert ran == ["inner"]
     assert turn["wait_s"] == 0 and inner["wait_s"] == 0
 
 
 def test_timing_turn_names_a_lock_file_it_cannot_open(tmp_path, monkeypatch):
     bad = tmp_path / "no_such_dir" / "turn.lock"
     monkeypatch.setenv(TIMING_LOCK_ENV, str(bad))
+    ran = []
     with pytest.raises(SystemExit, match="BENCH_TIMING_LOCK=.*no_such_dir.*cannot open"):
         with timing_turn():
-            pass
+            ran.append("body")
+    assert ran == []  # stopped before the timed body: nothing was timed unlocked
