@@ -29,7 +29,7 @@ cd "$(dirname "$0")/.."
 R="$OUT/results"
 mkdir -p "$R"
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
-export BENCH_TIMING_LOCK="$R/timing.lock"
+export BENCH_TIMING_LOCK="${BENCH_TIMING_LOCK:-$R/timing.lock}"  # one lock for instances run side by side
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # processes share the card's memory as they need it
 LIMIT=${LIMIT:-1500}
 SEEDS=${SEEDS:-4,10}
