@@ -22,7 +22,8 @@
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
 # command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
 # For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
-# (1024,4096) and TRAIN_EXTRA (arguments appended to every train row, e.g. "--tiny --image 64x64").
+# (1024,4096), SIM_VARIANTS (a comma list of the sim names below; default all of them) and TRAIN_EXTRA
+# (arguments appended to every train row, e.g. "--tiny --image 64x64").
 set -uo pipefail
 cd "$(dirname "$0")/.."
 : "${OUT:?set OUT to a directory}"
@@ -57,6 +58,7 @@ job() {  # name command...: run in the background under LIMIT, log to $R/name.lo
   PIDS+=($!)
 }
 sim() {  # name linalg solver-loop xla-flags batches physics
+  case ",${SIM_VARIANTS:-$1}," in *",$1,"*) ;; *) return 0 ;; esac  # SIM_VARIANTS: only these names
   local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_LINALG="$2" WAVELET_JAX_SOLVER_LOOP="$3")
   flags=${flags# }
   [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")  # never a blank XLA_FLAGS: XLA reads that as a file name
