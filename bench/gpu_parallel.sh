@@ -46,7 +46,7 @@ CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 T0=$SECONDS
 
 bundle() { tar -czf "$OUT/gpu_parallel.tar.gz.tmp" -C "$OUT" results && mv "$OUT/gpu_parallel.tar.gz.tmp" "$OUT/gpu_parallel.tar.gz"; }
-( while sleep 20; do bundle; done ) &
+( while sleep 20; do bundle; done ) </dev/null >/dev/null 2>&1 &  # off the output: its sleep outlives a kill
 BUNDLER=$!
 trap 'kill $BUNDLER 2>/dev/null; bundle' EXIT
 

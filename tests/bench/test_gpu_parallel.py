@@ -1,0 +1,45 @@
+"""bench/gpu_parallel.sh: its simulation phase, cut down to one tiny variant, on the CPU."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_sim_phase_runs_only_the_chosen_variant_under_the_lock(tmp_path):
+    env = dict(os.environ, OUT=str(tmp_path), SIM_TASK="transfer_cube", SIM_BATCH="1",
+               SIM_VARIANTS="while_library_cmdbuf", LIMIT="600",
+               PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
+    env.pop("BENCH_TIMING_LOCK", None)
+    r = subprocess.run(["bash", "bench/gpu_parallel.sh", "sim"], cwd=REPO, env=env, capture_output=True,
+                       text=True, timeout=900)
+    results = tmp_path / "results"
+    logs = {p.name: p.read_text() for p in results.glob("*.log")}
+    assert r.returncode == 0, (r.stdout, r.stderr, logs)
+    progress = (results / "progress").read_text().splitlines()
+    assert progress[0].startswith("sim_while_library_cmdbuf rc=0 "), progress
+    assert progress[-1].startswith("phase sim done"), progress
+    assert len(progress) == 2, progress  # the other six variants were skipped
+    rows = sorted(results.glob("sim_throughput_*.json"))
+    assert [p.name for p in rows] == ["sim_throughput_gpu_parallel_while_library_cmdbuf.json"]
+    d = json.loads(rows[0].read_text())
+    assert d["machine"]["timing_lock"] == str(results / "timing.lock")
+    assert [x["part"] for x in d["results"]] == ["physics", "combined"]
+    assert all(x["solver_loop"] == "while" and x["control_steps_per_s"] > 0 for x in d["results"])
+    with tarfile.open(tmp_path / "gpu_parallel.tar.gz") as t:  # the bundle holds what finished
+        assert "results/" + rows[0].name in t.getnames()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_unknown_phase_is_refused(tmp_path):
+    r = subprocess.run(["bash", "bench/gpu_parallel.sh", "simulate"], cwd=REPO, capture_output=True, text=True,
+                       env=dict(os.environ, OUT=str(tmp_path)), timeout=60)
+    assert r.returncode == 2 and "unknown phase simulate" in r.stdout
