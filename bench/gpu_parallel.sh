@@ -25,8 +25,13 @@
 # (1024,4096), SIM_VARIANTS (a comma list of the sim names below; default all of them) and TRAIN_EXTRA
 # (arguments appended to every train row, e.g. "--tiny --image 64x64").
 set -uo pipefail
+SIM_VARIANTS=${SIM_VARIANTS:-}
 cd "$(dirname "$0")/.."
 : "${OUT:?set OUT to a directory}"
+SIM_NAMES="while_library fixed_library fixed_library_cmdbuf while_library_cmdbuf fixed_unrolled fixed_unrolled_cmdbuf fixed_unrolled_cmdbuf_ls3"
+for v in ${SIM_VARIANTS//,/ }; do
+  case " $SIM_NAMES " in *" $v "*) ;; *) echo "SIM_VARIANTS: unknown variant '$v' (known: $SIM_NAMES)"; exit 2 ;; esac
+done
 R="$OUT/results"
 mkdir -p "$R"
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
