@@ -28,12 +28,7 @@ set -uo pipefail
 SIM_VARIANTS=${SIM_VARIANTS:-}
 cd "$(dirname "$0")/.."
 : "${OUT:?set OUT to a directory}"
-SIM_NAMES="while_library fixed_library fixed_library_cmdbuf while_library_cmdbuf fixed_unrolled fixed_unrolled_cmdbuf fixed_unrolled_cmdbuf_ls3"
-for v in ${SIM_VARIANTS//,/ }; do
-  case " $SIM_NAMES " in *" $v "*) ;; *) echo "SIM_VARIANTS: unknown variant '$v' (known: $SIM_NAMES)"; exit 2 ;; esac
-done
 R="$OUT/results"
-mkdir -p "$R"
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-/tmp/wavelet_jax_jax_cache}"
 export BENCH_TIMING_LOCK="${BENCH_TIMING_LOCK:-$R/timing.lock}"  # one lock for instances run side by side
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # processes share the card's memory as they need it
@@ -46,14 +41,7 @@ phases=("$@")
 [ ${#phases[@]} -eq 0 ] && phases=(sim train)
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n1 | grep -oiE '[A-Z][0-9]{3}' | head -n1 | tr 'A-Z' 'a-z')
 GPU=${GPU:-gpu}
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$R/nvidia_smi.txt" 2>&1
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-T0=$SECONDS
-
-bundle() { tar -czf "$OUT/gpu_parallel.tar.gz.tmp" -C "$OUT" results && mv "$OUT/gpu_parallel.tar.gz.tmp" "$OUT/gpu_parallel.tar.gz"; }
-( while sleep 20; do bundle; done ) </dev/null >/dev/null 2>&1 &  # off the output: its sleep outlives a kill
-BUNDLER=$!
-trap 'kill $BUNDLER 2>/dev/null; bundle' EXIT
 
 PIDS=()
 job() {  # name command...: run in the background under LIMIT, log to $R/name.log, note the end in $R/progress
@@ -63,6 +51,7 @@ job() {  # name command...: run in the background under LIMIT, log to $R/name.lo
   PIDS+=($!)
 }
 sim() {  # name linalg solver-loop xla-flags batches physics
+  [ -n "${REGISTER:-}" ] && { SIM_NAMES+=" $1"; return 0; }
   case ",${SIM_VARIANTS:-$1}," in *",$1,"*) ;; *) return 0 ;; esac  # SIM_VARIANTS: only these names
   local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_LINALG="$2" WAVELET_JAX_SOLVER_LOOP="$3")
   flags=${flags# }
@@ -71,6 +60,31 @@ sim() {  # name linalg solver-loop xla-flags batches physics
     python bench/sim_throughput.py --task "$SIM_TASK" --parts physics,combined --batch "$5" --res 120x160 \
     --seconds 2 --physics "$6" --out "$R/sim_throughput_${GPU}_parallel_$1.json"
 }
+sim_variants() {  # the simulation variants: the one list of their names and settings
+  sim while_library "" while "" "$SIM_BATCH" ""
+  sim fixed_library "" fixed "" "$SIM_BATCH" ""
+  sim fixed_library_cmdbuf "" fixed "$CB" "$SIM_BATCHES" ""
+  sim while_library_cmdbuf "" while "$CB" "$SIM_BATCH" ""
+  sim fixed_unrolled unrolled fixed "" "$SIM_BATCH" ""
+  sim fixed_unrolled_cmdbuf unrolled fixed "$CB" "$SIM_BATCHES" ""
+  sim fixed_unrolled_cmdbuf_ls3 unrolled fixed "$CB" "$SIM_BATCH" ls_iterations=3
+}
+SIM_NAMES=""; REGISTER=1 sim_variants
+for v in ${SIM_VARIANTS//,/ }; do
+  case " $SIM_NAMES " in *" $v "*) ;; *) echo "SIM_VARIANTS: unknown variant '$v' (known:$SIM_NAMES)"; exit 2 ;; esac
+done
+for phase in "${phases[@]}"; do
+  case $phase in sim|train) ;; *) echo "unknown phase $phase (sim, train)"; exit 2 ;; esac
+done
+
+mkdir -p "$R"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >"$R/nvidia_smi.txt" 2>&1
+T0=$SECONDS
+bundle() { tar -czf "$OUT/gpu_parallel.tar.gz.tmp" -C "$OUT" results && mv "$OUT/gpu_parallel.tar.gz.tmp" "$OUT/gpu_parallel.tar.gz"; }
+( while sleep 20; do bundle; done ) </dev/null >/dev/null 2>&1 &  # off the output: its sleep outlives a kill
+BUNDLER=$!
+trap 'kill $BUNDLER 2>/dev/null; bundle' EXIT
+
 train() {  # name args...: the train_throughput command line (args without spaces or empty values)
   local name=$1; shift
   echo python bench/train_throughput.py --image 480x640 --batch 32 --dtypes bfloat16 --seed-dtype bfloat16 \
@@ -80,13 +94,7 @@ train() {  # name args...: the train_throughput command line (args without space
 for phase in "${phases[@]}"; do
   case $phase in
     sim)
-      sim while_library "" while "" "$SIM_BATCH" ""
-      sim fixed_library "" fixed "" "$SIM_BATCH" ""
-      sim fixed_library_cmdbuf "" fixed "$CB" "$SIM_BATCHES" ""
-      sim while_library_cmdbuf "" while "$CB" "$SIM_BATCH" ""
-      sim fixed_unrolled unrolled fixed "" "$SIM_BATCH" ""
-      sim fixed_unrolled_cmdbuf unrolled fixed "$CB" "$SIM_BATCHES" ""
-      sim fixed_unrolled_cmdbuf_ls3 unrolled fixed "$CB" "$SIM_BATCH" ls_iterations=3
+      sim_variants
       wait "${PIDS[@]}"; PIDS=() ;;
     train)
       for s in ${SEEDS//,/ }; do
@@ -94,7 +102,6 @@ for phase in "${phases[@]}"; do
       done
       job train_seeds1 bash -c "$(train seeds1_profile --seeds 1 --profile 3) && $(train seeds1_frozen_bn --seeds 1 --variant model.norm=frozen_bn)"
       wait "${PIDS[@]}"; PIDS=() ;;
-    *) echo "unknown phase $phase (sim, train)"; exit 2 ;;
   esac
   echo "phase $phase done at $((SECONDS - T0))s" >>"$R/progress"
 done

@@ -43,6 +43,7 @@ def test_unknown_phase_is_refused(tmp_path):
     r = subprocess.run(["bash", "bench/gpu_parallel.sh", "simulate"], cwd=REPO, capture_output=True, text=True,
                        env=dict(os.environ, OUT=str(tmp_path)), timeout=60)
     assert r.returncode == 2 and "unknown phase simulate" in r.stdout
+    assert not (tmp_path / "results").exists()
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
