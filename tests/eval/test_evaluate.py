@@ -312,8 +312,9 @@ def test_reproduce_precompiler_waits_for_the_checkpoint_and_never_fails_the_run(
     ready = tmp_path / "ready"
 
     def fake(workdir, **kw):
+        missing = not ready.exists()  # decided before the call is counted: the loop below waits on the count
         calls.append(kw)
-        if not ready.exists():
+        if missing:
             raise EvaluationError("no best checkpoint yet")
         return "compiled"
 
