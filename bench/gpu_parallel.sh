@@ -18,7 +18,8 @@
 #        (envs/small_linalg.py), and ls_iterations=3.
 # train: bench/train_throughput.py at 480x640, batch 32, bfloat16, one background per step: one seed
 #        (timed, then 3 traced steps: where the time goes), then one seed with frozen BatchNorm; 4 and
-#        10 vmapped seeds (SEEDS=4 for the 4 only: 10 seeds need most of an 80 GB card).
+#        10 vmapped seeds (SEEDS=4 for the 4 only: 10 seeds need most of an 80 GB card); SEED_AXES=vmap,map
+#        (default vmap) adds the same seed counts as a loop over seeds (--seed-axis map).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
 # command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
 # For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
@@ -34,6 +35,7 @@ export BENCH_TIMING_LOCK="${BENCH_TIMING_LOCK:-$R/timing.lock}"  # one lock for 
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # processes share the card's memory as they need it
 LIMIT=${LIMIT:-1500}
 SEEDS=${SEEDS:-4,10}
+SEED_AXES=${SEED_AXES:-vmap}
 SIM_TASK=${SIM_TASK:-insertion}
 SIM_BATCH=${SIM_BATCH:-1024}
 SIM_BATCHES=${SIM_BATCHES:-1024,4096}
@@ -73,6 +75,9 @@ SIM_NAMES=""; REGISTER=1 sim_variants
 for v in ${SIM_VARIANTS//,/ }; do
   case " $SIM_NAMES " in *" $v "*) ;; *) echo "bench/gpu_parallel.sh: SIM_VARIANTS: unknown variant '$v' (known:$SIM_NAMES)" >&2; exit 2 ;; esac
 done
+for a in ${SEED_AXES//,/ }; do
+  case $a in vmap|map) ;; *) echo "bench/gpu_parallel.sh: SEED_AXES: unknown seed axis '$a' (known: vmap map)" >&2; exit 2 ;; esac
+done
 for phase in "${phases[@]}"; do
   case $phase in sim|train) ;; *) echo "bench/gpu_parallel.sh: unknown phase '$phase' (known: sim train)" >&2; exit 2 ;; esac
 done
@@ -97,8 +102,11 @@ for phase in "${phases[@]}"; do
       sim_variants
       wait "${PIDS[@]}"; PIDS=() ;;
     train)
-      for s in ${SEEDS//,/ }; do
-        job "train_seeds$s" $(train "seeds$s" --dtypes= --seeds "$s")
+      for a in ${SEED_AXES//,/ }; do
+        for s in ${SEEDS//,/ }; do
+          n="seeds$s"; [ "$a" = vmap ] || n="seeds${s}_$a"
+          job "train_$n" $(train "$n" --dtypes= --seeds "$s" --seed-axis "$a")
+        done
       done
       job train_seeds1 bash -c "$(train seeds1_profile --seeds 1 --profile 3) && $(train seeds1_frozen_bn --seeds 1 --variant model.norm=frozen_bn)"
       wait "${PIDS[@]}"; PIDS=() ;;

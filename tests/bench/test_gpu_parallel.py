@@ -53,3 +53,11 @@ def test_unknown_sim_variant_is_refused_before_anything_runs(tmp_path):
                        timeout=60)
     assert r.returncode == 2 and "SIM_VARIANTS: unknown variant 'fixed_unroled'" in r.stderr
     assert not (tmp_path / "results").exists()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_unknown_seed_axis_is_refused_before_anything_runs(tmp_path):
+    r = subprocess.run(["bash", "bench/gpu_parallel.sh", "train"], cwd=REPO, capture_output=True, text=True,
+                       env=dict(os.environ, OUT=str(tmp_path), SEED_AXES="vmap,pmap"), timeout=60)
+    assert r.returncode == 2 and "SEED_AXES: unknown seed axis 'pmap'" in r.stderr
+    assert not (tmp_path / "results").exists()
