@@ -182,6 +182,20 @@ def bench_render(args, results):
             )
 
 
+def random_rollout(env, steps: int):
+    """One env's ``steps`` control steps under uniform random actions in [-0.5, 0.5] (vmap it)."""
+
+    def rollout(state, key):
+        def body(state, k):
+            action = jax.random.uniform(k, (14,), minval=-0.5, maxval=0.5)
+            return env.step(state, action), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    return rollout
+
+
 def bench_env(args, results, part: str):
     """physics (no camera) or combined (one camera rendered every step) control steps/s."""
     h, w = args.res[0]
@@ -192,14 +206,7 @@ def bench_env(args, results, part: str):
         tqdm.write(f"{part}: skipped ({why})")
         return
     steps = args.steps_per_call
-
-    def rollout(state, key):
-        def body(state, k):
-            action = jax.random.uniform(k, (14,), minval=-0.5, maxval=0.5)
-            return env.step(state, action), None
-
-        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return state
+    rollout = random_rollout(env, steps)
 
     for batch in args.batch:
         keys = jax.random.split(jax.random.key(1), batch)

@@ -20,9 +20,11 @@ with at most a few more masked iterations (``tests/envs/test_solver_loop.py`` ch
 agree). The price is those extra iterations: the while loop stops once every env of the batch has
 converged, often before ``opt.iterations``. On the 2-core CPU (64 Insertion envs, physics only,
 both under the same background load) the fixed loop ran 30.1 control steps/s against 42.7 for the
-while loop (``bench/results/sim_throughput_cpu_loop_{fixed,while}.json``). Whether the saved round
-trips outweigh them on a GPU is to be measured (``bench/gpu_suite.sh``, ``SIM_LOOP``), so the fixed
-loop is opt-in.
+while loop (``bench/results/sim_throughput_cpu_loop_{fixed,while}.json``), and on one H100 both
+fixed-loop variants measured (with XLA's command buffers, unrolled or library linear algebra) were
+slower than the default too (``docs/benchmarks.md``): the saved round trips do not
+outweigh the extra iterations (``bench/solver_iterations.py`` counts them), so the fixed loop is
+opt-in.
 
 ``WAVELET_JAX_SOLVER_LOOP`` chooses: ``while`` (the default: MJX's own loop) or ``fixed``. It is
 read each time an env's step is traced.
@@ -49,18 +51,27 @@ def choice_from_env() -> str:
     return choice
 
 
-def fixed_trip_while_loop(trips: int):
-    """A ``jax.lax.while_loop`` replacement that runs ``trips`` masked iterations (a ``lax.scan``)."""
+def fixed_trip_while_loop(trips: int, count=None):
+    """A ``jax.lax.while_loop`` replacement that runs ``trips`` masked iterations (a ``lax.scan``).
+
+    ``count``, if given, is called on the host (``jax.debug.callback``) after each loop with the
+    number of iterations whose condition held, the trips MJX's own loop would have made (capped at
+    ``trips``). Under ``vmap`` it is called once per batch element, in batch order.
+    """
     if int(trips) < 1:
         raise ValueError(f"fixed_trip_while_loop: trips must be >= 1, got {trips}")
 
     def while_loop(cond_fun, body_fun, init_val):
-        def one(val, _):
+        def one(carry, _):
+            val, n = carry
             go = cond_fun(val)
             new = body_fun(val)
-            return jax.tree.map(lambda n, o: jnp.where(go, n, o), new, val), None
+            return (jax.tree.map(lambda a, b: jnp.where(go, a, b), new, val), n + go.astype(jnp.int32)), None
 
-        return jax.lax.scan(one, init_val, None, length=int(trips))[0]
+        val, n = jax.lax.scan(one, (init_val, jnp.int32(0)), None, length=int(trips))[0]
+        if count is not None:
+            jax.debug.callback(count, n)
+        return val
 
     return while_loop
 
@@ -82,14 +93,15 @@ class _JaxView:
 
 
 @contextlib.contextmanager
-def fixed_trip_loop(trips: int):
-    """Within the block, MJX's solver loop (traced there) runs exactly ``trips`` iterations."""
+def fixed_trip_loop(trips: int, count=None):
+    """Within the block, MJX's solver loop (traced there) runs exactly ``trips`` iterations
+    (``count``: see ``fixed_trip_while_loop``)."""
     if getattr(_mjx_solver, "jax", None) is not jax:
         raise RuntimeError(
             "envs.solver_loop: mujoco.mjx._src.solver no longer refers to jax as expected; set "
             f"{ENV_VAR}=while"
         )
-    _mjx_solver.jax = _JaxView(fixed_trip_while_loop(trips))
+    _mjx_solver.jax = _JaxView(fixed_trip_while_loop(trips, count))
     try:
         yield
     finally:

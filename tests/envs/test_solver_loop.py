@@ -52,6 +52,21 @@ def test_fixed_trip_loop_equals_the_while_loop(batched):
     assert list(np.asarray(got[1])) == [0, 1, 2, 5, 5]  # the loop really stopped at different steps
 
 
+def test_the_counter_reports_each_elements_trips_in_batch_order():
+    seen = []
+    fixed = solver_loop.fixed_trip_while_loop(5, count=lambda n: seen.append(int(n)))
+    cond, body = _toy(1.0)
+    x0 = jnp.asarray([0.3, 1.0, 3.0, 17.0, 1e6], jnp.float32)
+
+    def twice(x):  # two loops in a row inside the batched program, the second from 4x the first's end
+        x, _ = fixed(cond, body, (x, jnp.int32(0)))
+        return fixed(cond, body, (x * 4.0, jnp.int32(0)))
+
+    jax.block_until_ready(jax.jit(jax.vmap(twice))(x0))
+    # The while loop's trips (capped at 5), element by element, loop after loop.
+    assert seen == [0, 1, 2, 5, 5] + [1, 2, 2, 2, 5]
+
+
 def test_too_few_trips_truncate_so_the_count_matters():
     cond, body = _toy(1.0)
     x, n = solver_loop.fixed_trip_while_loop(2)(cond, body, (jnp.float32(17.0), jnp.int32(0)))
