@@ -9,7 +9,9 @@ scripted demonstrations (``--policy scripted``: grasps, hand-overs, contacts) wi
 ``iterations``) and writes, per task, the histogram of the trips per env and per batch (each
 substep's largest), their means, and the ratio of a fixed loop's iterations to the while loop's.
 
-Runs on the CPU as on a GPU (the counts do not depend on the device, up to floating point):
+A count, not a timing: every env's count of every substep goes to the host through a callback, which
+makes the run slow. Runs on the CPU as on a GPU (the counts do not depend on the device, up to
+floating point):
   python bench/solver_iterations.py --tasks insertion --batch 64,1024 --calls 4 \\
       --out bench/results/solver_iterations_cpu_random.json
   python bench/solver_iterations.py --policy scripted --tasks transfer_cube,insertion,transfer_plus,stack_two_blocks \\
@@ -43,13 +45,15 @@ def count_trips(task: str, batch: int, calls: int, steps_per_call: int, physics:
     env = envs.make(task, render=False, **physics)
     iterations = int(env.mjx_model.opt.iterations)
     seen: list[int] = []
-    with solver_loop.fixed_trip_loop(iterations, count=lambda n: seen.append(int(n))):
+    if policy == "scripted":
+        keys, replay = record._attempt_keys(0, 0, batch), scripted.no_replay(env, batch)
+    else:
+        keys = jax.random.split(jax.random.key(1), batch)
+        state = jax.jit(jax.vmap(env.reset))(keys)
+    with solver_loop.fixed_trip_loop(iterations, count=lambda n: seen.append(int(n))):  # traced in here
         if policy == "scripted":
-            keys, replay = record._attempt_keys(0, 0, batch), scripted.no_replay(env, batch)
             fn = jax.jit(scripted.make_rollout(env, record=False)).lower(keys, replay).compile()
         else:
-            keys = jax.random.split(jax.random.key(1), batch)
-            state = jax.jit(jax.vmap(env.reset))(keys)
             fn = jax.jit(jax.vmap(random_rollout(env, steps_per_call))).lower(state, keys).compile()
     if policy == "scripted":
         calls, steps_per_call = 1, env.episode_length
@@ -89,7 +93,7 @@ def main(argv=None):
     p.add_argument("--policy", choices=("random", "scripted"), default="random",
                    help="random actions (as bench/sim_throughput.py) or whole scripted episodes")
     p.add_argument("--calls", type=int, default=4, help="jitted calls per row (random policy)")
-    p.add_argument("--steps-per-call", type=int, default=10, help="control steps per call")
+    p.add_argument("--steps-per-call", type=int, default=10, help="control steps per call (random policy)")
     p.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
                    help="scalar scene.Physics fields to override, e.g. iterations=4")
     args = p.parse_args(argv)

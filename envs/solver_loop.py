@@ -62,15 +62,19 @@ def fixed_trip_while_loop(trips: int, count=None):
         raise ValueError(f"fixed_trip_while_loop: trips must be >= 1, got {trips}")
 
     def while_loop(cond_fun, body_fun, init_val):
-        def one(carry, _):
-            val, n = carry
+        def masked(val):  # one iteration, kept only where the condition holds
             go = cond_fun(val)
-            new = body_fun(val)
-            return (jax.tree.map(lambda a, b: jnp.where(go, a, b), new, val), n + go.astype(jnp.int32)), None
+            return go, jax.tree.map(lambda a, b: jnp.where(go, a, b), body_fun(val), val)
 
-        val, n = jax.lax.scan(one, (init_val, jnp.int32(0)), None, length=int(trips))[0]
-        if count is not None:
-            jax.debug.callback(count, n)
+        if count is None:  # the plain loop carries nothing but the value
+            return jax.lax.scan(lambda val, _: (masked(val)[1], None), init_val, None, length=int(trips))[0]
+
+        def counted(carry, _):
+            go, val = masked(carry[0])
+            return (val, carry[1] + go.astype(jnp.int32)), None
+
+        val, n = jax.lax.scan(counted, (init_val, jnp.int32(0)), None, length=int(trips))[0]
+        jax.debug.callback(count, n)
         return val
 
     return while_loop
