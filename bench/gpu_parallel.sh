@@ -15,11 +15,13 @@
 # sim:   bench/sim_throughput.py, insertion, 1024 envs (4096 for two variants), 120x160 top camera, for
 #        MJX's solver loop as a while loop or with a fixed trip count (envs/solver_loop.py), XLA's loops as
 #        CUDA-graph command buffers or not, the small linear algebra as library calls or unrolled
-#        (envs/small_linalg.py), and ls_iterations=3.
+#        (envs/small_linalg.py), and ls_iterations=3. SIM_PROFILE=N traces N more calls of each row
+#        (bench/sim_throughput.py --profile: where the GPU's time goes).
 # train: bench/train_throughput.py at 480x640, batch 32, bfloat16, one background per step: one seed
 #        (timed, then 3 traced steps: where the time goes), then one seed with frozen BatchNorm; 4 and
 #        10 vmapped seeds (SEEDS=4 for the 4 only: 10 seeds need most of an 80 GB card); SEED_AXES=vmap,map
-#        (default vmap) adds the same seed counts as a loop over seeds (--seed-axis map).
+#        (default vmap) adds the same seed counts as a loop over seeds (--seed-axis map); TRAIN_XLA_FLAGS
+#        adds a one-seed row compiled with those XLA flags (e.g. command buffers).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
 # command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
 # For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
@@ -60,10 +62,11 @@ sim() {  # name linalg solver-loop xla-flags batches physics
   [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")  # never a blank XLA_FLAGS: XLA reads that as a file name
   job "sim_$1" env "${vars[@]}" \
     python bench/sim_throughput.py --task "$SIM_TASK" --parts physics,combined --batch "$5" --res 120x160 \
-    --seconds 2 --physics "$6" --out "$R/sim_throughput_${GPU}_parallel_$1.json"
+    --seconds 2 --physics "$6" --profile "${SIM_PROFILE:-0}" --out "$R/sim_throughput_${GPU}_parallel_$1.json"
 }
 sim_variants() {  # the simulation variants: the one list of their names and settings
   sim while_library "" while "" "$SIM_BATCH" ""
+  sim while_library_ls3 "" while "" "$SIM_BATCH" ls_iterations=3
   sim fixed_library "" fixed "" "$SIM_BATCH" ""
   sim fixed_library_cmdbuf "" fixed "$CB" "$SIM_BATCHES" ""
   sim while_library_cmdbuf "" while "$CB" "$SIM_BATCH" ""
@@ -109,6 +112,9 @@ for phase in "${phases[@]}"; do
         done
       done
       job train_seeds1 bash -c "$(train seeds1_profile --seeds 1 --profile 3) && $(train seeds1_frozen_bn --seeds 1 --variant model.norm=frozen_bn)"
+      if [ -n "${TRAIN_XLA_FLAGS:-}" ]; then  # one more one-seed row compiled with these XLA flags
+        job train_seeds1_xla_flags env XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$TRAIN_XLA_FLAGS" $(train seeds1_xla_flags --seeds 1)
+      fi
       wait "${PIDS[@]}"; PIDS=() ;;
   esac
   echo "phase $phase done at $((SECONDS - T0))s" >>"$R/progress"

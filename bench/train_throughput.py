@@ -43,6 +43,18 @@ def step_flops(program) -> float | None:
     return float(flops) if flops and flops > 0 else None
 
 
+def memory_use(compiled) -> dict | None:
+    """XLA's device-memory plan of a compiled step, in GiB (None where the backend gives none)."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    gib = {k: getattr(m, f"{k}_size_in_bytes", None) for k in ("argument", "output", "temp", "alias", "generated_code")}
+    return {f"{k}_gib": v / 2**30 for k, v in gib.items() if v is not None}
+
+
 def conv_counts(lowered) -> dict:
     """The convolutions of a lowered step: how many, and how many distinct ones (operand types and
     attributes): XLA's GPU backend autotunes each distinct convolution, so the distinct count is a
@@ -63,8 +75,9 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="1,4,10", help="seed counts S for the vmapped-seed timing")
     p.add_argument("--seed-dtype", default="bfloat16", help="compute dtype of the seed timing")
     p.add_argument("--seed-axis", default="vmap", choices=("vmap", "map"),
-                   help="how the seeds run (config.seed_axis): vmap batches them into one program (its "
-                        "convolutions become grouped ones), map runs the one-seed program per seed")
+                   help="how the seeds run (config.seed_axis): vmap batches them into one program (one plain "
+                        "convolution per seed, or grouped ones with WAVELET_JAX_SEED_CONV=grouped), map runs "
+                        "the one-seed program per seed")
     p.add_argument("--backgrounds", type=int, default=0,
                    help="distinct background images per batch: 0 = one per sample; 1 = a simulated task's "
                         "dataset, as the device loader batches it (the background encoder runs once)")
@@ -93,6 +106,7 @@ def main(argv=None) -> int:
     from tqdm.auto import tqdm
 
     from configs import common
+    from wavelet_jax.models.seed_conv import seed_conv_mode
     from wavelet_jax.train.sharding import make_layout, over_seeds
 
     h, w = args.image
@@ -146,7 +160,7 @@ def main(argv=None) -> int:
         flops = count(lowered, num_seeds)
         row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
                    flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
-                   timing_turn_wait_s=turn["wait_s"], **conv_counts(lowered))
+                   timing_turn_wait_s=turn["wait_s"], memory=memory_use(step), **conv_counts(lowered))
         if profile is not None:
             row["profile"] = profile
             tqdm.write(format_summary(profile))
@@ -154,6 +168,7 @@ def main(argv=None) -> int:
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,
+              "seed_conv": seed_conv_mode(),
               "backgrounds": args.backgrounds, "count_only": args.count_only, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}

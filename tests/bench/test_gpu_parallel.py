@@ -27,7 +27,7 @@ def test_sim_phase_runs_only_the_chosen_variant_under_the_lock(tmp_path):
     progress = (results / "progress").read_text().splitlines()
     assert progress[0].startswith("sim_while_library_cmdbuf rc=0 "), progress
     assert progress[-1].startswith("phase sim done"), progress
-    assert len(progress) == 2, progress  # the other six variants were skipped
+    assert len(progress) == 2, progress  # the other seven variants were skipped
     rows = sorted(results.glob("sim_throughput_*.json"))
     assert [p.name for p in rows] == ["sim_throughput_gpu_parallel_while_library_cmdbuf.json"]
     d = json.loads(rows[0].read_text())

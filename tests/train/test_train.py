@@ -81,8 +81,9 @@ def test_run_outputs_and_resume(run_s2, data_dir):
 @pytest.mark.parametrize("seed_axis", ["map", "vmap"])
 def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axis):
     # Each seed's data stream, init and dropout keys depend on its own seed alone. With
-    # seed_axis="map" every seed runs the single-seed program: bit-identical. Vmapped seeds batch
-    # the convolutions (grouped) and matmuls, whose float32 rounding differs: the first step's
+    # seed_axis="map" every seed runs the single-seed program: bit-identical. Vmapped seeds run
+    # their convolutions one plain one per seed (models.seed_conv) but batch the matmuls, whose
+    # float32 rounding differs: the first step's
     # loss, from identical parameters, is ~3e-7 apart (relative). AdamW turns a gradient that is
     # itself rounding noise into a step of up to lr in a direction the noise picks, so with a
     # small eps the seeds drift apart (measured at eps 1e-6: losses 1.3e-6 apart by step 4,

@@ -35,6 +35,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wavelet_jax.models import seed_conv
 from wavelet_jax.models.common import ModelConfigMixin
 from wavelet_jax.models.resnet import ResNet18, normalize_imagenet
 from wavelet_jax.models.transformer import sine_encoding_1d, sine_encoding_2d
@@ -224,7 +225,8 @@ class ACT(nn.Module):
             self.backbone = ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt)
         else:
             self.backbones = [ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt) for _ in range(cfg.num_cameras)]
-        self.input_proj = nn.Conv(cfg.d_model, (1, 1), dtype=dt, name="input_proj")  # 1x1 projection
+        self.input_proj = nn.Conv(cfg.d_model, (1, 1), dtype=dt, conv_general_dilated=seed_conv.conv_general_dilated,
+                                  name="input_proj")  # 1x1 projection
         self.qpos_proj = nn.Dense(cfg.d_model, dtype=dt)  # proprioception token
         self.latent_out_proj = nn.Dense(cfg.d_model, dtype=dt)  # latent token
         self.extra_pos = self.param("extra_pos", _embed_init, (2, cfg.d_model))  # [latent, qpos] positions

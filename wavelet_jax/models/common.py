@@ -29,6 +29,8 @@ import numpy as np
 import optax
 from flax import traverse_util
 
+from wavelet_jax.models import seed_conv
+
 NORM_KINDS = ("group", "frozen_bn")
 DEPTHWISE_IMPLS = ("conv", "shift")
 
@@ -118,7 +120,8 @@ def make_conv(
     """A square convolution with PyTorch's symmetric explicit zero padding (never "SAME").
 
     PyTorch pads ``padding`` pixels on every side; XLA's "SAME" would pad strided convolutions
-    asymmetrically and shift the output grid, so the pads are given explicitly.
+    asymmetrically and shift the output grid, so the pads are given explicitly. Vmapped over seeds,
+    it runs one plain convolution per seed (``wavelet_jax.models.seed_conv``).
     """
     return nn.Conv(
         features=features,
@@ -129,6 +132,7 @@ def make_conv(
         dtype=dtype,
         param_dtype=jnp.float32,
         kernel_init=conv_init,
+        conv_general_dilated=seed_conv.conv_general_dilated,
         name=name,
     )
 

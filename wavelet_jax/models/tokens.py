@@ -22,6 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wavelet_jax.models import seed_conv
 from wavelet_jax.models.transformer import sine_encoding_2d
 
 Dtype = Any
@@ -76,7 +77,8 @@ class TokenCondenser(nn.Module):
         right = self.kernel - 1 - left
         y = jnp.swapaxes(x, 1, 2)  # [B, F, N]: F is the conv's spatial axis, N its channels
         y = jnp.pad(y, ((0, 0), (left, right), (0, 0)), mode="edge")
-        y = nn.Conv(self.num_tokens, (self.kernel,), padding="VALID", dtype=self.dtype, name="conv")(y)
+        y = nn.Conv(self.num_tokens, (self.kernel,), padding="VALID", dtype=self.dtype,
+                    conv_general_dilated=seed_conv.conv_general_dilated, name="conv")(y)
         return jnp.swapaxes(y, 1, 2)
 
 
@@ -97,7 +99,8 @@ class VisualTokenizer(nn.Module):
     @nn.compact
     def __call__(self, features: jax.Array, aux: jax.Array) -> jax.Array:
         x = jnp.concatenate([features.astype(self.dtype), aux.astype(self.dtype)], axis=-1)
-        x = nn.Conv(self.token_dim, (1, 1), dtype=self.dtype, name="input_proj")(x)
+        x = nn.Conv(self.token_dim, (1, 1), dtype=self.dtype,
+                    conv_general_dilated=seed_conv.conv_general_dilated, name="input_proj")(x)
         b, h, w, f = x.shape
         self.sow("intermediates", "fused_map", x)
         x = x.reshape(b, h * w, f)

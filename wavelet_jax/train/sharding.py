@@ -82,10 +82,11 @@ def over_seeds(step, layout: Layout, seed_axis: str = "vmap"):
 
     ``seed_axis="vmap"`` batches the seeds into one program; ``"map"`` runs them one after another
     inside it, so each seed runs the single-seed program and matches a single-seed run bit for bit
-    (vmapped seeds turn convolutions into grouped ones and matmuls into batched ones, which round
-    differently). With the seeds split over several devices the result runs under ``shard_map``:
-    each device batches only its own seeds, so XLA never partitions a grouped convolution (which it
-    cannot do for some group counts, e.g. 3 seeds per device).
+    (vmapped seeds run one plain convolution per seed, ``wavelet_jax.models.seed_conv``, but their
+    matmuls become batched ones, which round differently). With the seeds split over several
+    devices the result runs under ``shard_map``: each device batches only its own seeds, so XLA never
+    partitions a seed-batched op (it cannot partition a grouped convolution for some group counts,
+    e.g. 3 seeds per device, as under ``WAVELET_JAX_SEED_CONV=grouped``).
     """
     if seed_axis == "map":
         def seeds_step(state, batch):

@@ -1,0 +1,139 @@
+"""A convolution that stays a plain convolution when vmapped over its kernel (seed-parallel training).
+
+Seed-parallel training (``seed_axis="vmap"``, ``wavelet_jax.train.sharding.over_seeds``) vmaps the
+whole train step over a leading seed axis of the parameters. JAX's own batching rule turns a
+convolution whose kernel is batched into ONE grouped convolution (``feature_group_count = seeds``),
+and its gradients into grouped ones too; on a GPU those run far slower than the plain convolution
+(4 vmapped seeds of the Wavelet Policy took 25.7x one seed's step on an H100, ``docs/benchmarks.md``).
+
+``conv_general_dilated`` here has ``jax.lax.conv_general_dilated``'s signature (Flax's ``nn.Conv``
+takes it as its ``conv_general_dilated`` field) and computes the same thing, unbatched bit for bit.
+Its batching rule differs: when the kernel carries a vmapped axis, it runs one plain convolution per
+index of that axis and stacks the results, for the forward pass and for both gradients (a
+``custom_vjp`` whose forward and backward functions each have a ``custom_vmap`` rule). Each seed then
+runs exactly the single-seed convolutions, which XLA autotunes once per shape, while every other op
+of the step stays batched over the seeds. When only the input is batched (one kernel for all), and
+for grouped convolutions (the EfficientNet's depthwise ones, whose batched form is simply a wider
+depthwise convolution), JAX's own rule applies.
+
+``WAVELET_JAX_SEED_CONV=grouped`` (read when a step is traced) restores JAX's rule everywhere, for
+benchmarking the two (``bench/train_throughput.py``); the default is ``loop``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["SEED_CONV_MODES", "conv_general_dilated", "seed_conv_mode"]
+
+SEED_CONV_MODES = ("loop", "grouped")
+ENV_VAR = "WAVELET_JAX_SEED_CONV"
+
+
+def seed_conv_mode() -> str:
+    """The batching of kernel-vmapped convolutions: ``$WAVELET_JAX_SEED_CONV``, default ``loop``."""
+    mode = os.environ.get(ENV_VAR, "loop")
+    if mode not in SEED_CONV_MODES:
+        raise ValueError(f"{ENV_VAR}={mode!r} is not supported; expected one of {SEED_CONV_MODES}")
+    return mode
+
+
+def _static(value: Any) -> Any:
+    """A hashable form of a convolution argument (lists of pairs become tuples of tuples).
+
+    Named tuples (``lax.ConvDimensionNumbers``) are hashable already and stay as they are.
+    """
+    if isinstance(value, list) or type(value) is tuple:
+        return tuple(_static(v) for v in value)
+    return value
+
+
+def conv_general_dilated(
+    lhs: jax.Array,
+    rhs: jax.Array,
+    window_strides: Sequence[int],
+    padding: str | Sequence[tuple[int, int]],
+    lhs_dilation: Sequence[int] | None = None,
+    rhs_dilation: Sequence[int] | None = None,
+    dimension_numbers: Any = None,
+    feature_group_count: int = 1,
+    batch_group_count: int = 1,
+    precision: Any = None,
+    preferred_element_type: Any = None,
+) -> jax.Array:
+    """``jax.lax.conv_general_dilated`` with a per-kernel batching rule (see the module docstring)."""
+    kwargs = dict(
+        window_strides=_static(window_strides),
+        padding=_static(padding),
+        lhs_dilation=_static(lhs_dilation),
+        rhs_dilation=_static(rhs_dilation),
+        dimension_numbers=_static(dimension_numbers),
+        feature_group_count=int(feature_group_count),
+        batch_group_count=int(batch_group_count),
+        precision=precision,
+        preferred_element_type=preferred_element_type,
+    )
+    if feature_group_count != 1 or batch_group_count != 1 or seed_conv_mode() == "grouped":
+        return lax.conv_general_dilated(lhs, rhs, **kwargs)
+    return _looped_conv(tuple(sorted(kwargs.items(), key=lambda kv: kv[0])))(lhs, rhs)
+
+
+@functools.lru_cache(maxsize=None)
+def _looped_conv(static: tuple):
+    """The custom-vjp, custom-vmap convolution for one set of static arguments."""
+    kwargs = dict(static)
+
+    def plain(lhs, rhs):
+        return lax.conv_general_dilated(lhs, rhs, **kwargs)
+
+    def plain_grads(lhs, rhs, ct):  # the conv is linear in each operand: transpose it, no forward pass
+        (d_lhs,) = jax.linear_transpose(lambda a: plain(a, rhs), lhs)(ct)
+        (d_rhs,) = jax.linear_transpose(lambda b: plain(lhs, b), rhs)(ct)
+        return d_lhs, d_rhs
+
+    @jax.custom_batching.custom_vmap
+    def forward(lhs, rhs):
+        return plain(lhs, rhs)
+
+    @forward.def_vmap
+    def _forward_rule(axis_size, in_batched, lhs, rhs):
+        lhs_b, rhs_b = in_batched
+        if not rhs_b:  # one kernel for every index: JAX folds the axis into the batch
+            return jax.vmap(plain, in_axes=(0, None))(lhs, rhs), True
+        outs = [forward(lhs[i] if lhs_b else lhs, rhs[i]) for i in range(axis_size)]
+        return jnp.stack(outs), True
+
+    @jax.custom_batching.custom_vmap
+    def backward(lhs, rhs, ct):
+        return plain_grads(lhs, rhs, ct)
+
+    @backward.def_vmap
+    def _backward_rule(axis_size, in_batched, lhs, rhs, ct):
+        lhs_b, rhs_b, ct_b = in_batched
+        if not rhs_b:
+            axes = (0 if lhs_b else None, None, 0 if ct_b else None)
+            return jax.vmap(plain_grads, in_axes=axes)(lhs, rhs, ct), (True, True)
+        grads = [
+            backward(lhs[i] if lhs_b else lhs, rhs[i], ct[i] if ct_b else ct) for i in range(axis_size)
+        ]
+        return (jnp.stack([g[0] for g in grads]), jnp.stack([g[1] for g in grads])), (True, True)
+
+    @jax.custom_vjp
+    def conv(lhs, rhs):
+        return forward(lhs, rhs)
+
+    def conv_fwd(lhs, rhs):
+        return forward(lhs, rhs), (lhs, rhs)
+
+    def conv_bwd(res, ct):
+        lhs, rhs = res
+        return backward(lhs, rhs, ct)
+
+    conv.defvjp(conv_fwd, conv_bwd)
+    return conv
