@@ -19,7 +19,7 @@
 #        (bench/sim_throughput.py --profile: where the GPU's time goes).
 # train: bench/train_throughput.py at 480x640, batch 32, bfloat16, one background per step: one seed
 #        (timed, then 3 traced steps: where the time goes), then one seed with frozen BatchNorm; 4 and
-#        10 vmapped seeds (SEEDS=4 for the 4 only: 10 seeds need most of an 80 GB card); SEED_AXES=vmap,map
+#        10 vmapped seeds (SEEDS=4 for the 4 only; XLA plans 25 GiB for 10 seeds); SEED_AXES=vmap,map
 #        (default vmap) adds the same seed counts as a loop over seeds (--seed-axis map); TRAIN_XLA_FLAGS
 #        adds a one-seed row compiled with those XLA flags (e.g. command buffers).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a

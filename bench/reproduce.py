@@ -423,8 +423,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed-axis", choices=("map", "vmap"), default="map",
                    help="map: the seeds run one after another inside each step (each seed bit-identical to "
                         "a single-seed run); vmap: batched in one program, one plain convolution per seed "
-                        "(at 480x640 on an H200, 4 seeds cost 3.04x one seed's step and compile no longer "
-                        "than it; not yet timed inside this pipeline; docs/benchmarks.md)")
+                        "(at 480x640 on an H200, 4 seeds cost 3.04x one seed's step and compile about as long "
+                        "as one; not yet timed inside this pipeline; docs/benchmarks.md)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="compute dtype; auto: bfloat16 on a GPU, float32 elsewhere (parameters stay float32)")
     p.add_argument("--steps", type=int, default=None, help="training steps (default: the config's, 100k)")
