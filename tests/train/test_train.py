@@ -83,12 +83,12 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
     # Each seed's data stream, init and dropout keys depend on its own seed alone. With
     # seed_axis="map" every seed runs the single-seed program: bit-identical. Vmapped seeds run
     # their convolutions one plain one per seed (models.seed_conv) but batch the matmuls, whose
-    # float32 rounding differs: the first step's
-    # loss, from identical parameters, is ~3e-7 apart (relative). AdamW turns a gradient that is
-    # itself rounding noise into a step of up to lr in a direction the noise picks, so with a
-    # small eps the seeds drift apart (measured at eps 1e-6: losses 1.3e-6 apart by step 4,
-    # parameters 2e-5; at 1e-4: parameters 1.4e-6). eps = 1e-3 keeps the comparison about the
-    # arithmetic of the seed axis (measured: parameters <= 2.5e-7 apart, losses <= 6e-7).
+    # float32 rounding differs. AdamW turns a gradient that is itself rounding noise into a step of
+    # up to lr in a direction the noise picks, so with a small eps the seeds drift apart (measured
+    # at eps 1e-6: parameters 2.3e-6 apart after 4 steps; 2e-5 with the grouped convolutions of
+    # WAVELET_JAX_SEED_CONV=grouped). eps = 1e-3 keeps the comparison about the arithmetic of the
+    # seed axis (measured: the first step's losses equal, parameters <= 1.2e-7 apart after 4 steps,
+    # losses <= 4.4e-7 relative).
     # Validation follows the seed axis too (at steps 2 and 4).
     cfg = dict(num_steps=4, val_every=2, checkpoint_every=4, log_every=1, seed_axis=seed_axis, **{"optim.eps": 1e-3})
     train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "both")
@@ -115,7 +115,7 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
         if seed_axis == "map":
             assert got == want and got_val == want_val
         else:
-            np.testing.assert_allclose(got, want, rtol=2e-6, atol=0)  # rounding alone is ~3e-7 at step 1
+            np.testing.assert_allclose(got, want, rtol=2e-6, atol=0)  # batched matmuls: ~4e-7 by step 4
             np.testing.assert_allclose(got_val, want_val, rtol=2e-6, atol=0)
 
 

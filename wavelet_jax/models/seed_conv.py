@@ -81,7 +81,7 @@ def conv_general_dilated(
     )
     if feature_group_count != 1 or batch_group_count != 1 or seed_conv_mode() == "grouped":
         return lax.conv_general_dilated(lhs, rhs, **kwargs)
-    return _looped_conv(tuple(sorted(kwargs.items(), key=lambda kv: kv[0])))(lhs, rhs)
+    return _looped_conv(tuple(kwargs.items()))(lhs, rhs)  # a hashable key, always in this order
 
 
 @functools.lru_cache(maxsize=None)
