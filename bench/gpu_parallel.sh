@@ -5,7 +5,7 @@
 # every timed row and profile). A process's compile can still overlap another's timing (the GPU's
 # convolution autotuning runs while compiling): the JSON of each row says the lock was used.
 #
-#   OUT=DIR bash bench/gpu_parallel.sh [sim] [train]      # default: both phases, sim first
+#   OUT=DIR bash bench/gpu_parallel.sh [sim] [train] [variants]   # default: sim, then train
 #
 # Past one command's time limit, start it in the background on the warm machine and collect the
 # bundle in later commands:
@@ -22,6 +22,12 @@
 #        10 vmapped seeds (SEEDS=4 for the 4 only; XLA plans 25 GiB for 10 seeds); SEED_AXES=vmap,map
 #        (default vmap) adds the same seed counts as a loop over seeds (--seed-axis map); TRAIN_XLA_FLAGS
 #        adds a one-seed row compiled with those XLA flags (e.g. command buffers).
+# variants: one-seed rows of the same step (timed, then 3 traced steps) for the ways the convolutions
+#        can run: 1x1 convolutions as matrix products or cuDNN convolutions (WAVELET_JAX_POINTWISE),
+#        ResNet18's conv1 as one 7x7/2 convolution or space to depth (model.stem), the EfficientNet's
+#        depthwise convolutions as cuDNN's or shift-and-add (model.depthwise), frozen BatchNorm, and
+#        without XLA's command buffers (their trace names every fusion). TRAIN_VARIANTS: a comma list
+#        of the names below (default all of them).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
 # command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
 # For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
@@ -29,6 +35,7 @@
 # (arguments appended to every train row, e.g. "--tiny --image 64x64").
 set -uo pipefail
 SIM_VARIANTS=${SIM_VARIANTS:-}
+TRAIN_VARIANTS=${TRAIN_VARIANTS:-}
 cd "$(dirname "$0")/.."
 : "${OUT:?set OUT to a directory}"
 R="$OUT/results"
@@ -74,15 +81,35 @@ sim_variants() {  # the simulation variants: the one list of their names and set
   sim fixed_unrolled_cmdbuf unrolled fixed "$CB" "$SIM_BATCHES" ""
   sim fixed_unrolled_cmdbuf_ls3 unrolled fixed "$CB" "$SIM_BATCH" ls_iterations=3
 }
+train_variant() {  # name pointwise-mode model-variant xla-flags: a one-seed train row (phase variants)
+  [ -n "${REGISTER:-}" ] && { TRAIN_NAMES+=" $1"; return 0; }
+  case ",${TRAIN_VARIANTS:-$1}," in *",$1,"*) ;; *) return 0 ;; esac
+  local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_POINTWISE="$2")
+  flags=${flags# }
+  [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")
+  job "variant_$1" env "${vars[@]}" $(train "variant_$1" --dtypes= --seeds 1 --profile 3 ${3:+--variant $3})
+}
+train_variants() {  # the training-step variants: the one list of their names and settings
+  train_variant conv conv "" ""
+  train_variant dot dot "" ""
+  train_variant dot_s2d dot model.stem=space_to_depth ""
+  train_variant dot_s2d_shift dot model.stem=space_to_depth,model.depthwise=shift ""
+  train_variant dot_s2d_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn ""
+  train_variant dot_s2d_no_cmdbuf dot model.stem=space_to_depth --xla_gpu_enable_command_buffer=
+}
 SIM_NAMES=""; REGISTER=1 sim_variants
+TRAIN_NAMES=""; REGISTER=1 train_variants
 for v in ${SIM_VARIANTS//,/ }; do
   case " $SIM_NAMES " in *" $v "*) ;; *) echo "bench/gpu_parallel.sh: SIM_VARIANTS: unknown variant '$v' (known:$SIM_NAMES)" >&2; exit 2 ;; esac
+done
+for v in ${TRAIN_VARIANTS//,/ }; do
+  case " $TRAIN_NAMES " in *" $v "*) ;; *) echo "bench/gpu_parallel.sh: TRAIN_VARIANTS: unknown variant '$v' (known:$TRAIN_NAMES)" >&2; exit 2 ;; esac
 done
 for a in ${SEED_AXES//,/ }; do
   case $a in vmap|map) ;; *) echo "bench/gpu_parallel.sh: SEED_AXES: unknown seed axis '$a' (known: vmap map)" >&2; exit 2 ;; esac
 done
 for phase in "${phases[@]}"; do
-  case $phase in sim|train) ;; *) echo "bench/gpu_parallel.sh: unknown phase '$phase' (known: sim train)" >&2; exit 2 ;; esac
+  case $phase in sim|train|variants) ;; *) echo "bench/gpu_parallel.sh: unknown phase '$phase' (known: sim train variants)" >&2; exit 2 ;; esac
 done
 
 mkdir -p "$R"
@@ -115,6 +142,9 @@ for phase in "${phases[@]}"; do
       if [ -n "${TRAIN_XLA_FLAGS:-}" ]; then  # one more one-seed row compiled with these XLA flags
         job train_seeds1_xla_flags env XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$TRAIN_XLA_FLAGS" $(train seeds1_xla_flags --seeds 1)
       fi
+      wait "${PIDS[@]}"; PIDS=() ;;
+    variants)
+      train_variants
       wait "${PIDS[@]}"; PIDS=() ;;
   esac
   echo "phase $phase done at $((SECONDS - T0))s" >>"$R/progress"

@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     from tqdm.auto import tqdm
 
     from configs import common
-    from wavelet_jax.models.seed_conv import seed_conv_mode
+    from wavelet_jax.models.seed_conv import pointwise_mode, seed_conv_mode
     from wavelet_jax.train.sharding import make_layout, over_seeds
 
     h, w = args.image
@@ -168,7 +168,7 @@ def main(argv=None) -> int:
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,
-              "seed_conv": seed_conv_mode(),
+              "seed_conv": seed_conv_mode(), "pointwise": pointwise_mode(),
               "backgrounds": args.backgrounds, "count_only": args.count_only, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}

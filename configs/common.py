@@ -32,6 +32,7 @@ def model_config() -> ml_collections.ConfigDict:
     c.backbone_width = 64  # ResNet18 (stride 32 -> 15x20x512)
     c.shared_backbone = False  # one trunk per camera (2-camera count nearer the paper's 25.31 M)
     c.norm = "group"  # group (from scratch) | frozen_bn (imported ImageNet weights)
+    c.stem = "conv"  # ResNet18 conv1: conv (one 7x7/2 convolution) | space_to_depth (the same as a 4x4/1 one)
     c.token_dim = 512  # 1x1 projection of the 728-channel [trunk; aux] map
     c.aux_pos_dim = 128  # aux map = 128 sine position + 32 camera + 56 qpos = 216 channels
     c.aux_cam_dim = 32
@@ -118,6 +119,7 @@ def act_model_config() -> ml_collections.ConfigDict:
     c.backbone_width = 64  # ResNet18
     c.shared_backbone = True  # ACT runs one trunk over every camera
     c.norm = "group"  # as our Wavelet Policy from scratch; frozen_bn + pretrained.resnet18 = ACT's
+    c.stem = "conv"  # ResNet18 conv1: conv | space_to_depth
     c.d_model = 512
     c.num_heads = 8
     c.ff_dim = 3200

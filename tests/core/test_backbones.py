@@ -26,12 +26,14 @@ from wavelet_jax.models.common import (
     conv_init,
     count_params,
     group_count,
+    make_conv,
     normalize_imagenet,
+    space_to_depth_conv7x7s2,
     trainable_mask,
     with_frozen_norms,
 )
 from wavelet_jax.models.efficientnet import MBConv, EfficientNetB0, efficientnet_b0_features, make_divisible
-from wavelet_jax.models.resnet import ResNet18, resnet18_output_shape
+from wavelet_jax.models.resnet import ResNet18, SpaceToDepthStem, resnet18_output_shape
 
 # torchvision's own counts: sum(p.numel()) of resnet18 without fc, of efficientnet_b0().features.
 RESNET18_TRUNK_PARAMS = 11_176_512
@@ -228,6 +230,39 @@ def test_efficientnet_depthwise_impls_agree_and_bad_name_is_clear():
     np.testing.assert_array_equal(EfficientNetB0(**TINY_EFFNET).apply(variables, x), conv)  # conv is the default
     with pytest.raises(ValueError, match=r"depthwise='fft'.*'conv', 'shift'"):
         EfficientNetB0(depthwise="fft", **TINY_EFFNET).apply(variables, x)
+
+
+@pytest.mark.parametrize("size", [(16, 22), (17, 23), (15, 15)])
+def test_space_to_depth_stem_equals_conv1(size):
+    """conv1 as a 4x4/1 convolution of 2x2 pixel blocks computes the 7x7/2 convolution (values and
+    the kernel's gradient, even and odd sizes), vmapped over seeds too, with the very same parameter."""
+    x = jax.random.normal(jax.random.key(30), (2, *size, 3))
+    reference = make_conv(8, 7, 2, 3, jnp.float32, "conv1")
+    ref_vars = reference.init(jax.random.key(31), x)
+    stem = SpaceToDepthStem(8, name="conv1")
+    variables = stem.init(jax.random.key(31), x)
+    assert _tree_equal(variables, ref_vars)  # same tree and initial values as make_conv's conv1
+    loss = lambda module: lambda v: jnp.sum(jnp.sin(module.apply(v, x)))  # noqa: E731
+    out, ref = stem.apply(variables, x), reference.apply(ref_vars, x)
+    assert out.shape == ref.shape == (2, -(-size[0] // 2), -(-size[1] // 2), 8)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(jax.grad(loss(stem))(variables)["params"]["kernel"],
+                               jax.grad(loss(reference))(ref_vars)["params"]["kernel"], rtol=1e-4, atol=1e-4)
+    seeds = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), variables)  # two seeds' kernels
+    batched = jax.vmap(lambda v: stem.apply(v, x))(seeds)
+    np.testing.assert_allclose(batched[1], reference.apply(jax.tree.map(lambda a: 2 * a, ref_vars), x), rtol=1e-5, atol=2e-5)
+    with pytest.raises(ValueError, match=r"kernel \(5, 5, 3, 8\) is not \[7, 7, 3, F\]"):
+        space_to_depth_conv7x7s2(x, jnp.zeros((5, 5, 3, 8)))
+
+
+def test_resnet18_stems_agree_and_bad_stem_is_clear():
+    x = jax.random.normal(jax.random.key(32), (2, 40, 64, 3))
+    variables = ResNet18(**TINY_RESNET).init(jax.random.key(33), x)
+    conv = ResNet18(**TINY_RESNET).apply(variables, x)
+    s2d = ResNet18(stem="space_to_depth", **TINY_RESNET).apply(variables, x)
+    np.testing.assert_allclose(s2d, conv, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"stem='fft'.*'conv', 'space_to_depth'"):
+        ResNet18(stem="fft", **TINY_RESNET).apply(variables, x)
 
 
 def test_bfloat16_compute_is_close_to_float32():

@@ -113,3 +113,45 @@ def test_make_conv_keeps_flax_parameters_and_batches_per_seed():
     want = jax.jit(jax.vmap(jax.grad(lambda p: loss(theirs, p))))(p_theirs)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+POINTWISE_CASES = [  # lhs shape, rhs shape, strides, padding, dimension numbers
+    ((2, 9, 11, 5), (1, 1, 5, 7), (1, 1), "VALID", DN2),
+    ((2, 9, 11, 5), (1, 1, 5, 7), (2, 2), ((0, 0), (0, 0)), DN2),  # ResNet's strided shortcut
+    ((2, 9, 11, 5), (1, 1, 5, 7), (2, 3), "SAME", DN2),
+    ((2, 5, 9, 11), (7, 5, 1, 1), (1, 2), "VALID", ("NCHW", "OIHW", "NHWC")),  # layouts are followed
+    ((2, 13, 5), (1, 5, 7), (2,), "VALID", ("NWC", "WIO", "NWC")),
+]
+
+
+@pytest.mark.parametrize("lhs_shape, rhs_shape, strides, padding, dn", POINTWISE_CASES)
+def test_pointwise_dot_computes_the_1x1_convolution(lhs_shape, rhs_shape, strides, padding, dn, monkeypatch):
+    """WAVELET_JAX_POINTWISE=dot: a 1x1 convolution becomes a matrix product with the same value and
+    gradients (to float32 rounding), also vmapped over seeds' kernels (one batched product)."""
+    monkeypatch.setenv(seed_conv.POINTWISE_ENV_VAR, "dot")
+    kx, kw = jax.random.split(jax.random.key(3))
+    x, w = jax.random.normal(kx, (SEEDS, *lhs_shape)), jax.random.normal(kw, (SEEDS, *rhs_shape))
+    kw_ = dict(strides=strides, padding=padding, dn=dn)
+    f = jax.jit(jax.vmap(_value_and_grads(seed_conv.conv_general_dilated, **kw_)))
+    want = jax.jit(jax.vmap(_value_and_grads(lax.conv_general_dilated, **kw_)))(x, w)
+    for a, b in zip(jax.tree.leaves(f(x, w)), jax.tree.leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    hlo = f.lower(x, w).as_text()
+    assert "stablehlo.convolution" not in hlo and "stablehlo.dot_general" in hlo
+    monkeypatch.setenv(seed_conv.POINTWISE_ENV_VAR, "conv")  # the default: a convolution per seed
+    assert jax.jit(jax.vmap(_value_and_grads(seed_conv.conv_general_dilated, **kw_))).lower(x, w).as_text().count(
+        "stablehlo.convolution") == 3 * SEEDS
+
+
+def test_pointwise_dot_leaves_other_convolutions_and_a_bad_mode(xw, monkeypatch):
+    monkeypatch.setenv(seed_conv.POINTWISE_ENV_VAR, "dot")
+    x, w = xw
+    # a 3x3 kernel, and a 1x1 kernel with padding or dilation, stay convolutions
+    assert "stablehlo.convolution" in jax.jit(_value_and_grads(seed_conv.conv_general_dilated)).lower(x[0], w[0]).as_text()
+    w1 = w[0, :1, :1]
+    for kwargs in (dict(padding=((1, 1), (0, 0))), dict(padding="VALID", rhs_dilation=(2, 2))):
+        out = seed_conv.conv_general_dilated(x[0], w1, (1, 1), dimension_numbers=DN2, **kwargs)
+        np.testing.assert_array_equal(out, lax.conv_general_dilated(x[0], w1, (1, 1), dimension_numbers=DN2, **kwargs))
+    monkeypatch.setenv(seed_conv.POINTWISE_ENV_VAR, "matmul")
+    with pytest.raises(ValueError, match="WAVELET_JAX_POINTWISE='matmul' is not supported"):
+        seed_conv.conv_general_dilated(x[0], w1, (1, 1), "VALID", dimension_numbers=DN2)

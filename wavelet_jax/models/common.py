@@ -33,6 +33,7 @@ from wavelet_jax.models import seed_conv
 
 NORM_KINDS = ("group", "frozen_bn")
 DEPTHWISE_IMPLS = ("conv", "shift")
+STEM_IMPLS = ("conv", "space_to_depth")
 
 # ImageNet channel statistics used by every torchvision classification model.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -78,6 +79,12 @@ def check_depthwise(impl: str, where: str) -> None:
     """Raises a ValueError naming ``where`` if ``impl`` is not one of ``DEPTHWISE_IMPLS``."""
     if impl not in DEPTHWISE_IMPLS:
         raise ValueError(f"{where}: depthwise={impl!r} is not supported; expected one of {DEPTHWISE_IMPLS}")
+
+
+def check_stem(impl: str, where: str) -> None:
+    """Raises a ValueError naming ``where`` if ``impl`` is not one of ``STEM_IMPLS``."""
+    if impl not in STEM_IMPLS:
+        raise ValueError(f"{where}: stem={impl!r} is not supported; expected one of {STEM_IMPLS}")
 
 
 def group_count(channels: int, max_groups: int = 32) -> int:
@@ -134,6 +141,33 @@ def make_conv(
         kernel_init=conv_init,
         conv_general_dilated=seed_conv.conv_general_dilated,
         name=name,
+    )
+
+
+def space_to_depth_conv7x7s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """ResNet's stem convolution (7x7, stride 2, zero padding 3) as a 4x4 stride-1 convolution.
+
+    ``x [B, H, W, C]`` and ``kernel [7, 7, C, F]`` -> ``[B, ceil(H/2), ceil(W/2), F]``, the same sum of
+    products as ``lax.conv_general_dilated(x, kernel, (2, 2), ((3, 3), (3, 3)))`` in another order.
+    The padded input is cut into 2x2 pixel blocks stacked along the channels (``[B, H'/2, W'/2, 4C]``)
+    and the kernel, padded to 8x8 with zeros, into the matching 4x4 kernel of ``4C`` channels: output
+    pixel ``i`` reads padded rows ``2i .. 2i+7`` either way. A 3-channel stride-2 convolution uses
+    tensor cores poorly on a GPU; the rearranged one has 12 channels and stride 1. The kernel
+    parameter keeps its 7x7 shape, so checkpoints and imported weights do not depend on the form.
+    Vmapped over seeds it runs one plain convolution per seed, as ``make_conv`` does.
+    """
+    b, h, w, c = x.shape
+    kh, kw, kc, f = kernel.shape
+    if (kh, kw) != (7, 7) or kc != c:
+        raise ValueError(f"space_to_depth_conv7x7s2: kernel {tuple(kernel.shape)} is not [7, 7, {c}, F] for input {tuple(x.shape)}")
+    # Pad 3 on each side (PyTorch's padding), plus one row/column where needed to make the size even.
+    x = jnp.pad(x, ((0, 0), (3, 3 + h % 2), (3, 3 + w % 2), (0, 0)))
+    hb, wb = x.shape[1] // 2, x.shape[2] // 2
+    x = x.reshape(b, hb, 2, wb, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, 4 * c)
+    k = jnp.pad(kernel, ((0, 1), (0, 1), (0, 0), (0, 0)))
+    k = k.reshape(4, 2, 4, 2, c, f).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, f)
+    return seed_conv.conv_general_dilated(
+        x, k, (1, 1), ((0, 0), (0, 0)), dimension_numbers=("NHWC", "HWIO", "NHWC")
     )
 
 
@@ -239,6 +273,7 @@ class ModelConfigMixin:
         name = type(self).__name__
         if self.norm not in NORMS:
             raise ValueError(f"{name}.norm {self.norm!r} is not one of {NORMS}")
+        check_stem(self.stem, name)
         if self.dtype not in COMPUTE_DTYPES:
             raise ValueError(f"{name}.dtype {self.dtype!r} is not one of {tuple(COMPUTE_DTYPES)}")
         if self.d_model % self.num_heads:

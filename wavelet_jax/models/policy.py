@@ -67,6 +67,7 @@ class PolicyConfig(ModelConfigMixin):
     backbone_width: int = 64  # ResNet18 stem width (64 = standard; 8 * width channels out)
     shared_backbone: bool = False  # False: one ResNet18 per camera (nearer the paper's 2-camera count)
     norm: str = "group"  # "group" (from scratch) or "frozen_bn" (imported ImageNet weights)
+    stem: str = "conv"  # ResNet18 conv1: conv | space_to_depth (same parameter; common.space_to_depth_conv7x7s2)
     token_dim: int = 512  # channels after the 1x1 projection of [trunk map; aux map]
     aux_pos_dim: int = 128  # 2-D sine positional encoding channels of the aux map
     aux_cam_dim: int = 32  # learned camera-view embedding channels
@@ -157,10 +158,10 @@ class WaveletPolicy(nn.Module):
         cfg = self.cfg
         dt = cfg.compute_dtype
         if cfg.shared_backbone:
-            self.backbone = ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt)
+            self.backbone = ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt, stem=cfg.stem)
         else:
             self.backbones = [
-                ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt) for _ in range(cfg.num_cameras)
+                ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=dt, stem=cfg.stem) for _ in range(cfg.num_cameras)
             ]
         self.auxiliary = AuxiliaryMap(cfg.num_cameras, cfg.aux_pos_dim, cfg.aux_cam_dim, cfg.aux_qpos_dim, dtype=dt)
         self.tokenizer = VisualTokenizer(cfg.token_dim, cfg.num_tokens, cfg.condense_kernel, cfg.view_dim, dtype=dt)

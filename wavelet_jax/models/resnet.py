@@ -28,12 +28,15 @@ import jax.numpy as jnp
 from wavelet_jax.models.common import (
     check_image_input,
     check_norm,
+    check_stem,
+    conv_init,
     make_conv,
     make_norm,
     normalize_imagenet,
+    space_to_depth_conv7x7s2,
 )
 
-__all__ = ["BasicBlock", "ResNet18", "normalize_imagenet", "resnet18_output_shape"]
+__all__ = ["BasicBlock", "ResNet18", "SpaceToDepthStem", "normalize_imagenet", "resnet18_output_shape"]
 
 # Blocks per stage of ResNet18.
 STAGE_BLOCKS = (2, 2, 2, 2)
@@ -69,6 +72,18 @@ class BasicBlock(nn.Module):
         return nn.relu(y + shortcut)
 
 
+class SpaceToDepthStem(nn.Module):
+    """conv1 computed by ``space_to_depth_conv7x7s2``; its parameter is exactly ``make_conv``'s (no bias)."""
+
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", conv_init, (7, 7, x.shape[-1], self.features), jnp.float32)
+        return space_to_depth_conv7x7s2(x.astype(self.dtype), kernel.astype(self.dtype))
+
+
 class ResNet18(nn.Module):
     """ResNet18 trunk: normalised images ``[B, H, W, 3]`` -> ``[B, ceil(H/32), ceil(W/32), 8 * width]``.
 
@@ -78,6 +93,9 @@ class ResNet18(nn.Module):
       norm: ``"group"`` (GroupNorm, default) or ``"frozen_bn"`` (BatchNorm on running statistics,
         for imported ImageNet weights); see ``wavelet_jax.models.common``.
       dtype: compute dtype (parameters are float32 regardless). The output has this dtype.
+      stem: how conv1 (7x7, stride 2) runs: ``"conv"`` (one XLA convolution) or ``"space_to_depth"``
+        (``common.space_to_depth_conv7x7s2``: 2x2 pixel blocks as channels, a 4x4 stride-1
+        convolution). The same parameter and the same arithmetic, in another summation order.
 
     The input must already be normalised float (``normalize_imagenet``); uint8 input is rejected
     so a forgotten normalisation cannot pass silently.
@@ -86,14 +104,19 @@ class ResNet18(nn.Module):
     width: int = 64
     norm: str = "group"
     dtype: Any = jnp.float32
+    stem: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         check_norm(self.norm, "ResNet18")
+        check_stem(self.stem, "ResNet18")
         if not isinstance(self.width, int) or self.width < 1:
             raise ValueError(f"ResNet18: width must be a positive int, got {self.width!r}")
         check_image_input(x, "ResNet18")
-        x = make_conv(self.width, 7, 2, 3, self.dtype, "conv1")(x)
+        if self.stem == "space_to_depth":
+            x = SpaceToDepthStem(self.width, self.dtype, name="conv1")(x)
+        else:
+            x = make_conv(self.width, 7, 2, 3, self.dtype, "conv1")(x)
         x = make_norm(self.norm, self.width, self.dtype, "norm1")(x)
         x = nn.relu(x)
         # PyTorch pads max-pooling with -inf; Flax's max_pool pads with its -inf init value too.

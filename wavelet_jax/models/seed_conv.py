@@ -30,10 +30,12 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["SEED_CONV_MODES", "conv_general_dilated", "seed_conv_mode"]
+__all__ = ["POINTWISE_MODES", "SEED_CONV_MODES", "conv_general_dilated", "pointwise_mode", "seed_conv_mode"]
 
 SEED_CONV_MODES = ("loop", "grouped")
 ENV_VAR = "WAVELET_JAX_SEED_CONV"
+POINTWISE_MODES = ("dot", "conv")
+POINTWISE_ENV_VAR = "WAVELET_JAX_POINTWISE"
 
 
 def seed_conv_mode() -> str:
@@ -41,6 +43,14 @@ def seed_conv_mode() -> str:
     mode = os.environ.get(ENV_VAR, "loop")
     if mode not in SEED_CONV_MODES:
         raise ValueError(f"{ENV_VAR}={mode!r} is not supported; expected one of {SEED_CONV_MODES}")
+    return mode
+
+
+def pointwise_mode() -> str:
+    """How 1x1 convolutions run: ``$WAVELET_JAX_POINTWISE``, default ``conv`` (see ``_pointwise_dot``)."""
+    mode = os.environ.get(POINTWISE_ENV_VAR, "conv")
+    if mode not in POINTWISE_MODES:
+        raise ValueError(f"{POINTWISE_ENV_VAR}={mode!r} is not supported; expected one of {POINTWISE_MODES}")
     return mode
 
 
@@ -79,9 +89,49 @@ def conv_general_dilated(
         precision=precision,
         preferred_element_type=preferred_element_type,
     )
-    if feature_group_count != 1 or batch_group_count != 1 or seed_conv_mode() == "grouped":
+    if feature_group_count != 1 or batch_group_count != 1:
+        return lax.conv_general_dilated(lhs, rhs, **kwargs)
+    if pointwise_mode() == "dot" and _is_pointwise(lhs, rhs, kwargs):
+        return _pointwise_dot(lhs, rhs, kwargs)
+    if seed_conv_mode() == "grouped":
         return lax.conv_general_dilated(lhs, rhs, **kwargs)
     return _looped_conv(tuple(kwargs.items()))(lhs, rhs)  # a hashable key, always in this order
+
+
+def _is_pointwise(lhs: jax.Array, rhs: jax.Array, kwargs: dict) -> bool:
+    """A 1x1 (any rank) kernel, no padding, no dilation: a matrix product of strided input pixels."""
+    dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
+    if any(rhs.shape[d] != 1 for d in dn.rhs_spec[2:]):
+        return False
+    padding = kwargs["padding"]  # a string pads a 1x1 kernel by nothing ("SAME" and "VALID" alike)
+    if not isinstance(padding, str) and any(lo or hi for lo, hi in padding):
+        return False
+    return all(d is None or all(v == 1 for v in d) for d in (kwargs["lhs_dilation"], kwargs["rhs_dilation"]))
+
+
+def _pointwise_dot(lhs: jax.Array, rhs: jax.Array, kwargs: dict) -> jax.Array:
+    """A 1x1 convolution as ``lax.dot_general`` over the channels of the strided input pixels.
+
+    The same sum of products as the convolution. Matrix products, unlike convolutions, can run inside
+    XLA's GPU command buffers (CUDA graphs), and vmapped over seeds they become one batched product
+    rather than one convolution per seed.
+    """
+    dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
+    strides = kwargs["window_strides"]
+    n_spatial = len(dn.lhs_spec) - 2
+    # Channels last: [N, spatial..., C] (a no-op for NHWC), every stride-th pixel.
+    x = jnp.transpose(lhs, (dn.lhs_spec[0], *dn.lhs_spec[2:], dn.lhs_spec[1]))
+    if any(s != 1 for s in strides):
+        x = x[(slice(None), *(slice(None, None, s) for s in strides))]
+    w = jnp.transpose(rhs, (dn.rhs_spec[1], dn.rhs_spec[0], *dn.rhs_spec[2:])).reshape(rhs.shape[dn.rhs_spec[1]], -1)
+    y = lax.dot_general(x, w, (((n_spatial + 1,), (0,)), ((), ())), precision=kwargs["precision"],
+                        preferred_element_type=kwargs["preferred_element_type"])
+    # Back to the requested output layout: out_spec names where batch, feature and spatial dims go.
+    order = (0, n_spatial + 1, *range(1, n_spatial + 1))  # [N, F, spatial...] in y's axes
+    inverse = [0] * len(order)
+    for src, dst in zip(order, dn.out_spec):
+        inverse[dst] = src
+    return jnp.transpose(y, inverse)
 
 
 @functools.lru_cache(maxsize=None)
