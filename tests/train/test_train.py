@@ -72,6 +72,8 @@ def test_run_outputs_and_resume(run_s2, data_dir):
     # summary.json's parameter count is one seed's (the stored parameters carry a seed axis of 2).
     assert summary["params"] == sum(x.size for x in before) // 2
     assert json.loads((wd / "summary.json").read_text())["params"] == summary["params"]
+    # how the convolutions ran (environment switches; the test environment sets neither)
+    assert summary["convolutions"] == {"seed_conv": "loop", "pointwise": "conv"}
     again = train_and_evaluate(tiny_config(data_dir, num_seeds=2), wd)
     assert again["steps"] == 12
     for a, b in zip(before, _leaves(final_params(wd))):
@@ -232,6 +234,7 @@ def test_unreadable_checkpoint_falls_back(run_s2, tmp_path, capsys):
         ("horizon", 12, "config.horizon"),
         ("cameras", ("top", "belly"), "unknown camera 'belly'"),
         ("train_until", -1.0, "config.train_until"),
+        ("model.stem", "fft", "stem='fft' is not supported"),
     ],
 )
 def test_config_errors_before_any_work(data_dir, tmp_path, field, value, match):
@@ -239,6 +242,14 @@ def test_config_errors_before_any_work(data_dir, tmp_path, field, value, match):
     wd = tmp_path / "never"
     with pytest.raises(ConfigError, match=match):
         train_and_evaluate(cfg, wd)
+    assert not wd.exists()
+
+
+def test_bad_convolution_switch_is_a_config_error(data_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("WAVELET_JAX_POINTWISE", "matmul")
+    wd = tmp_path / "never"
+    with pytest.raises(ConfigError, match="WAVELET_JAX_POINTWISE='matmul' is not supported"):
+        train_and_evaluate(tiny_config(data_dir), wd)
     assert not wd.exists()
 
 

@@ -77,6 +77,15 @@ def check_config(config: ml_collections.ConfigDict) -> None:
             raise ConfigError(f"config.{name} must be a finite number >= 0 (0: none), got {config[name]}")
     if int(config.keep_checkpoints) < 1:
         raise ConfigError(f"config.keep_checkpoints must be >= 1, got {config.keep_checkpoints}")
+    # The convolutions' environment switches (WAVELET_JAX_SEED_CONV, WAVELET_JAX_POINTWISE) are read
+    # when the step is traced; a bad value is reported here, before any work.
+    from wavelet_jax.models import seed_conv
+
+    for mode in (seed_conv.seed_conv_mode, seed_conv.pointwise_mode):
+        try:
+            mode()
+        except ValueError as e:
+            raise ConfigError(str(e)) from e
     # The model's own checks (dtype, norm, head counts, ...) raise ValueError naming the field.
     from wavelet_jax.train.policies import build_policy
 

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from wavelet_jax.data import memory as data_memory
 from wavelet_jax.data import pipeline
 from wavelet_jax.data.stats import load_or_compute_stats, write_json_atomic
+from wavelet_jax.models import seed_conv
 from wavelet_jax.models.common import count_params
 from wavelet_jax.train import checkpoint as ckpt
 from wavelet_jax.train import finetune
@@ -563,6 +564,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         "wall_time_s": time.time() - t_start,
         "timing_s": timing,
         "complete": step >= num_steps,
+        # How the convolutions ran (environment switches, not config fields; the same arithmetic,
+        # rounded in another order): wavelet_jax.models.seed_conv.
+        "convolutions": {"seed_conv": seed_conv.seed_conv_mode(), "pointwise": seed_conv.pointwise_mode()},
     }
     if jax.process_index() == 0:
         write_json_atomic(workdir / "summary.json", summary)
