@@ -18,6 +18,13 @@ depthwise convolution), JAX's own rule applies.
 
 ``WAVELET_JAX_SEED_CONV=grouped`` (read when a step is traced) restores JAX's rule everywhere, for
 benchmarking the two (``bench/train_throughput.py``); the default is ``loop``.
+
+``WAVELET_JAX_POINTWISE=dot`` (also read when a step is traced; default ``conv``) computes every 1x1
+convolution without padding or dilation as a matrix product over the channels of the strided
+input pixels (``_pointwise_dot``): the same sums in another order. On a GPU, XLA's command buffers
+(CUDA graphs) take matrix products but not convolutions, so a step with many small 1x1
+convolutions (the EfficientNet's, on one background image a step) makes fewer separate launches,
+and vmapped over seeds the product is one batched product rather than a convolution per seed.
 """
 
 from __future__ import annotations
@@ -91,16 +98,17 @@ def conv_general_dilated(
     )
     if feature_group_count != 1 or batch_group_count != 1:
         return lax.conv_general_dilated(lhs, rhs, **kwargs)
-    if pointwise_mode() == "dot" and _is_pointwise(lhs, rhs, kwargs):
-        return _pointwise_dot(lhs, rhs, kwargs)
+    if pointwise_mode() == "dot":
+        dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
+        if _is_pointwise(rhs, dn, kwargs):
+            return _pointwise_dot(lhs, rhs, dn, kwargs)
     if seed_conv_mode() == "grouped":
         return lax.conv_general_dilated(lhs, rhs, **kwargs)
     return _looped_conv(tuple(kwargs.items()))(lhs, rhs)  # a hashable key, always in this order
 
 
-def _is_pointwise(lhs: jax.Array, rhs: jax.Array, kwargs: dict) -> bool:
+def _is_pointwise(rhs: jax.Array, dn: lax.ConvDimensionNumbers, kwargs: dict) -> bool:
     """A 1x1 (any rank) kernel, no padding, no dilation: a matrix product of strided input pixels."""
-    dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
     if any(rhs.shape[d] != 1 for d in dn.rhs_spec[2:]):
         return False
     padding = kwargs["padding"]  # a string pads a 1x1 kernel by nothing ("SAME" and "VALID" alike)
@@ -109,14 +117,13 @@ def _is_pointwise(lhs: jax.Array, rhs: jax.Array, kwargs: dict) -> bool:
     return all(d is None or all(v == 1 for v in d) for d in (kwargs["lhs_dilation"], kwargs["rhs_dilation"]))
 
 
-def _pointwise_dot(lhs: jax.Array, rhs: jax.Array, kwargs: dict) -> jax.Array:
+def _pointwise_dot(lhs: jax.Array, rhs: jax.Array, dn: lax.ConvDimensionNumbers, kwargs: dict) -> jax.Array:
     """A 1x1 convolution as ``lax.dot_general`` over the channels of the strided input pixels.
 
     The same sum of products as the convolution. Matrix products, unlike convolutions, can run inside
     XLA's GPU command buffers (CUDA graphs), and vmapped over seeds they become one batched product
     rather than one convolution per seed.
     """
-    dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
     strides = kwargs["window_strides"]
     n_spatial = len(dn.lhs_spec) - 2
     # Channels last: [N, spatial..., C] (a no-op for NHWC), every stride-th pixel.
