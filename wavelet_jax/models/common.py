@@ -69,22 +69,22 @@ def normalize_imagenet(images: jax.Array, dtype: Any = jnp.float32) -> jax.Array
     return ((x - mean) / std).astype(dtype)
 
 
+def check_choice(value: str, choices: tuple[str, ...], field: str, where: str) -> None:
+    """Raises a ValueError naming ``where`` and ``field`` if ``value`` is not one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{where}: {field}={value!r} is not supported; expected one of {choices}")
+
+
 def check_norm(norm: str, where: str) -> None:
-    """Raises a ValueError naming ``where`` if ``norm`` is not one of ``NORM_KINDS``."""
-    if norm not in NORM_KINDS:
-        raise ValueError(f"{where}: norm={norm!r} is not supported; expected one of {NORM_KINDS}")
+    check_choice(norm, NORM_KINDS, "norm", where)
 
 
 def check_depthwise(impl: str, where: str) -> None:
-    """Raises a ValueError naming ``where`` if ``impl`` is not one of ``DEPTHWISE_IMPLS``."""
-    if impl not in DEPTHWISE_IMPLS:
-        raise ValueError(f"{where}: depthwise={impl!r} is not supported; expected one of {DEPTHWISE_IMPLS}")
+    check_choice(impl, DEPTHWISE_IMPLS, "depthwise", where)
 
 
 def check_stem(impl: str, where: str) -> None:
-    """Raises a ValueError naming ``where`` if ``impl`` is not one of ``STEM_IMPLS``."""
-    if impl not in STEM_IMPLS:
-        raise ValueError(f"{where}: stem={impl!r} is not supported; expected one of {STEM_IMPLS}")
+    check_choice(impl, STEM_IMPLS, "stem", where)
 
 
 def group_count(channels: int, max_groups: int = 32) -> int:

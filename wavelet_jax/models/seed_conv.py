@@ -39,26 +39,28 @@ from jax import lax
 
 __all__ = ["POINTWISE_MODES", "SEED_CONV_MODES", "conv_general_dilated", "pointwise_mode", "seed_conv_mode"]
 
-SEED_CONV_MODES = ("loop", "grouped")
+SEED_CONV_MODES = ("loop", "grouped")  # the first is the default
 ENV_VAR = "WAVELET_JAX_SEED_CONV"
-POINTWISE_MODES = ("dot", "conv")
+POINTWISE_MODES = ("conv", "dot")  # the first is the default
 POINTWISE_ENV_VAR = "WAVELET_JAX_POINTWISE"
+
+
+def _env_mode(var: str, modes: tuple[str, ...]) -> str:
+    """``$var``, one of ``modes`` (the first is the default); anything else is a clear error."""
+    mode = os.environ.get(var, modes[0])
+    if mode not in modes:
+        raise ValueError(f"{var}={mode!r} is not supported; expected one of {modes}")
+    return mode
 
 
 def seed_conv_mode() -> str:
     """The batching of kernel-vmapped convolutions: ``$WAVELET_JAX_SEED_CONV``, default ``loop``."""
-    mode = os.environ.get(ENV_VAR, "loop")
-    if mode not in SEED_CONV_MODES:
-        raise ValueError(f"{ENV_VAR}={mode!r} is not supported; expected one of {SEED_CONV_MODES}")
-    return mode
+    return _env_mode(ENV_VAR, SEED_CONV_MODES)
 
 
 def pointwise_mode() -> str:
     """How 1x1 convolutions run: ``$WAVELET_JAX_POINTWISE``, default ``conv`` (see ``_pointwise_dot``)."""
-    mode = os.environ.get(POINTWISE_ENV_VAR, "conv")
-    if mode not in POINTWISE_MODES:
-        raise ValueError(f"{POINTWISE_ENV_VAR}={mode!r} is not supported; expected one of {POINTWISE_MODES}")
-    return mode
+    return _env_mode(POINTWISE_ENV_VAR, POINTWISE_MODES)
 
 
 def _static(value: Any) -> Any:
