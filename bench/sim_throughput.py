@@ -200,6 +200,8 @@ def bench_env(args, results, part: str):
     """physics (no camera) or combined (one camera rendered every step) control steps/s."""
     h, w = args.res[0]
     overrides = dict(image_size=(h, w), cameras=(args.camera,) if part == "combined" else ())
+    if args.impl != "jax":  # MJX's Warp physics: its contact buffer is sized for the largest batch
+        overrides.update(impl=args.impl, max_worlds=max(args.batch))
     env, why = _try_make_env(args.task, **overrides, **args.physics)
     if env is None:
         results.append({"part": part, "skipped": why})
@@ -231,6 +233,7 @@ def bench_env(args, results, part: str):
             "timed_calls": n,
             "steps_per_call": steps,
             "physics_overrides": dict(args.physics),
+            "impl": args.impl,  # MJX's implementation of the physics (envs/warp_impl.py)
             "linalg": small_linalg.choice_from_env(),  # WAVELET_JAX_LINALG (envs/small_linalg.py)
             "solver_loop": solver_loop.choice_from_env(),  # WAVELET_JAX_SOLVER_LOOP (envs/solver_loop.py)
         }
@@ -257,6 +260,9 @@ def main(argv=None):
     p.add_argument("--steps-per-call", type=int, default=10, help="control steps per jitted call (lax.scan)")
     p.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
                    help="scalar scene.Physics fields to override in the physics and combined parts, e.g. iterations=4,ls_iterations=4")
+    p.add_argument("--impl", choices=("jax", "warp"), default="jax",
+                   help="MJX's implementation of the physics in the physics and combined parts: jax (default) or "
+                        "warp (MuJoCo Warp's kernels; needs warp-lang; envs/warp_impl.py)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after timing each row, trace N more calls with the JAX profiler and store where their "
                         "time goes (per kind of XLA op, per scope, heaviest ops; bench/profile_trace.py)")

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import scene, solver_loop
+from envs import scene, solver_loop, warp_impl
 from envs import tasks as tasks_lib
 from envs.tasks import base as task_base
 
@@ -131,6 +131,11 @@ class Env:
       bg_occlusion: None or (lo, hi): a square of random area fraction in [lo, hi] at a random place
         blacks out part of each background image (not the live images).
       physics: scene.Physics; further keyword arguments override its fields (timestep=0.004, ...).
+      impl: MJX's implementation of the physics: "jax" (default; any backend, bit-reproducible on a
+        CPU) or "warp" (MuJoCo Warp's kernels, for NVIDIA GPUs; needs warp-lang and mujoco-warp, and
+        one jax.vmap over environments; see envs/warp_impl.py).
+      max_worlds: impl="warp" only: the most environments one vmapped batch may hold (it sizes the
+        batch's shared contact buffer).
     """
 
     def __init__(
@@ -145,6 +150,8 @@ class Env:
         table_color: str | Sequence[str] = "default",
         bg_occlusion: Sequence[float] | None = None,
         physics: scene.Physics | None = None,
+        impl: str = "jax",
+        max_worlds: int = 1024,
         **physics_overrides,
     ):
         self.task = tasks_lib.get_task(task)
@@ -154,7 +161,12 @@ class Env:
             raise TypeError(f"envs.make({task!r}): unknown override(s) {sorted(unknown)}")
         self.physics = dataclasses.replace(physics or scene.Physics(), **physics_overrides)
         self.mj_model = scene.build_model(task, self.physics)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        self.impl = warp_impl.check_impl(impl)
+        if isinstance(max_worlds, bool) or not isinstance(max_worlds, int) or max_worlds < 1:
+            raise ValueError(f"max_worlds must be a positive int, got {max_worlds!r}")
+        self.max_worlds = max_worlds
+        # The implementation is always named: with impl left out, MJX may pick Warp on an NVIDIA GPU.
+        self.mjx_model = mjx.put_model(self.mj_model, impl=self.impl)
 
         if control_hz <= 0:
             raise ValueError(f"control_hz must be positive, got {control_hz}")
@@ -212,10 +224,17 @@ class Env:
         self._table_geom_mask = np.zeros(self.mj_model.ngeom, dtype=bool)
         self._table_geom_mask[self.ids.table_geoms] = True
         self._geom_rgba = np.asarray(self.mj_model.geom_rgba, dtype=np.float32)
-        data0 = mjx.make_data(self.mjx_model)
-        # Contacts are first computed by the first step; until then no contact may read as touching.
-        far = jnp.full_like(data0._impl.contact.dist, 1e6)
-        self._data0 = data0.tree_replace({"_impl.contact.dist": far})
+        jax_data = mjx.make_data(mjx.put_model(self.mj_model, impl="jax"), impl="jax")
+        if self.impl == "warp":
+            # Per environment, as many contact slots and constraint rows as the JAX data has.
+            self._data0 = mjx.make_data(
+                self.mj_model, impl="warp", naconmax=max_worlds * int(jax_data._impl.contact.dist.shape[0]),
+                njmax=max(int(jax_data._impl.efc_J.shape[0]), 1),
+            )  # no contact is filled (nacon = 0) until the first step
+        else:
+            # Contacts are first computed by the first step; until then no contact may read as touching.
+            far = jnp.full_like(jax_data._impl.contact.dist, 1e6)
+            self._data0 = jax_data.tree_replace({"_impl.contact.dist": far})
 
         self._renderer = None
         if self.render_enabled:
@@ -336,10 +355,13 @@ class Env:
         data = self._data0.replace(qpos=qpos, qvel=qvel, ctrl=self.ctrl_from_action(action))
         # Body, geom and site frames (for planners and images) and cameras (for images). Contacts and
         # dynamics are left for the first step, which recomputes everything from qpos anyway.
-        data = mjx.kinematics(self.mjx_model, data)
-        if self.render_enabled:
-            data = mjx.com_pos(self.mjx_model, data)
-            data = mjx.camlight(self.mjx_model, data)
+        if self.impl == "warp":
+            data = mjx.forward(self.mjx_model, data)  # Warp has no camlight of its own
+        else:
+            data = mjx.kinematics(self.mjx_model, data)
+            if self.render_enabled:
+                data = mjx.com_pos(self.mjx_model, data)
+                data = mjx.camlight(self.mjx_model, data)
 
         k_color, k_occ = jax.random.split(key)
         color = jax.random.randint(k_color, (), 0, len(self.table_colors))
@@ -453,21 +475,33 @@ class Env:
 
     def touch_matrix(self, data: mjx.Data) -> jax.Array:
         """bool [G+1, G+1]: which contact groups (env.contact_groups.names, + "none") touch."""
+        if self.impl == "warp":
+            g1, g2, dist, filled, world = warp_impl.contacts(data)
+            g = len(self.contact_groups.names) + 1
+            gog = jnp.asarray(self.contact_groups.group_of_geom)
+            active = filled & (dist < task_base.TOUCH_TOLERANCE)
+            t = warp_impl.world_any(data.qpos, gog[g1] * g + gog[g2], active, world, g * g).reshape(g, g)
+            return t | t.T
         c = data._impl.contact
         return self.contact_groups.touch_matrix(c.geom1, c.geom2, c.dist)
 
     def _disturbed_now(self, data: mjx.Data) -> jax.Array:
         """bool [n_obj]: each object has a contact with anything but the table this step."""
-        c = data._impl.contact
-        active = c.dist < task_base.TOUCH_TOLERANCE
+        if self.impl == "warp":
+            g1, g2, dist, filled, world = warp_impl.contacts(data)
+            active = filled & (dist < task_base.TOUCH_TOLERANCE)
+        else:
+            c = data._impl.contact
+            g1, g2, active = c.geom1, c.geom2, c.dist < task_base.TOUCH_TOLERANCE
         obj = jnp.asarray(self._object_of_geom)
         table = jnp.asarray(self._table_geom_mask)
-        o1, o2 = obj[c.geom1], obj[c.geom2]
+        o1, o2 = obj[g1], obj[g2]
         n = len(self.object_names)
-        hit = jnp.zeros(n + 1, bool)  # index n collects "not an object"
-        hit = hit.at[jnp.where(o1 < 0, n, o1)].max(active & ~table[c.geom2])
-        hit = hit.at[jnp.where(o2 < 0, n, o2)].max(active & ~table[c.geom1])
-        return hit[:n]
+        keys = jnp.concatenate([jnp.where(o1 < 0, n, o1), jnp.where(o2 < 0, n, o2)])
+        values = jnp.concatenate([active & ~table[g2], active & ~table[g1]])
+        if self.impl == "warp":  # index n collects "not an object"
+            return warp_impl.world_any(data.qpos, keys, values, jnp.concatenate([world, world]), n + 1)[:n]
+        return jnp.zeros(n + 1, bool).at[keys].max(values)[:n]
 
     def _query(self, data: mjx.Data, touch: jax.Array) -> task_base.Query:
         pos = {n: data.xpos[b] for n, b in self.ids.object_body.items()}

@@ -1,0 +1,92 @@
+"""MJX's Warp implementation of the physics (``envs.make(task, impl="warp")``), for NVIDIA GPUs.
+
+MJX runs a model either as JAX code (``impl="jax"``, the default: any backend, bit-reproducible on
+a CPU) or through MuJoCo Warp's CUDA kernels (``impl="warp"``: ``mujoco-warp`` and ``warp-lang``
+installed, ``pip install -e '.[warp]'``; Warp also runs on a CPU, slowly, which the tests use).
+The Warp data differ from the JAX data in one way that the environment sees: contacts are not
+per environment. All environments of a vmapped batch share one contact buffer of ``naconmax``
+slots (``max_worlds`` times the per-environment capacity of the JAX implementation), in which each
+contact carries the index of its environment in the batch (``contact__worldid``) and only the first
+``nacon`` slots are filled, in no fixed order.
+
+:func:`world_any` turns such a buffer into per-environment flags: inside ``jax.vmap`` it scatters
+each contact into the row of its environment (a custom batching rule, since the buffer itself is
+not batched), and outside it treats the buffer as one environment's. The flags are a maximum over
+the contacts, so the order of the buffer does not change them.
+
+Limits of the Warp path: one level of ``jax.vmap`` over environments (MuJoCo Warp numbers the
+environments of nested vmaps as one flat batch, which the rule cannot split again); at most
+``max_worlds`` environments per batch; the physics is not bit-reproducible run to run (contacts are
+collected with atomic operations), so recorded datasets and the determinism tests use ``impl="jax"``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+IMPLS = ("jax", "warp")
+
+
+def check_impl(impl: str) -> str:
+    """`impl` if it is one of IMPLS and can run here; else a ValueError / RuntimeError that says why."""
+    if impl not in IMPLS:
+        raise ValueError(f"impl={impl!r}: unknown physics implementation; expected one of {IMPLS}")
+    if impl == "warp":
+        try:
+            from mujoco.mjx import warp as mjx_warp  # noqa: F401  (MJX's Warp bindings)
+
+            installed = bool(mjx_warp.WARP_INSTALLED)
+        except ImportError:
+            installed = False
+        if not installed:
+            raise RuntimeError(
+                "impl='warp' needs the packages warp-lang and mujoco-warp (pip install -e '.[warp]'); "
+                "they are not importable here. impl='jax' (the default) needs neither."
+            )
+    return impl
+
+
+@functools.lru_cache(maxsize=None)
+def _world_any_fn(size: int):
+    @jax.custom_batching.custom_vmap
+    def world_any(marker, keys, values, worldid):
+        del marker
+        return jnp.zeros(size, bool).at[keys].max(values & (worldid == 0), mode="drop")
+
+    @world_any.def_vmap
+    def _rule(axis_size, in_batched, marker, keys, values, worldid):
+        del marker
+        if any(in_batched[1:]):
+            raise NotImplementedError(
+                "envs.warp_impl.world_any: the contact buffer is batched, i.e. the environments are "
+                "vmapped more than once; impl='warp' supports one jax.vmap over environments"
+            )
+        ok = values & (worldid >= 0) & (worldid < axis_size)
+        out = jnp.zeros((axis_size, size), bool).at[jnp.clip(worldid, 0, axis_size - 1), keys].max(ok, mode="drop")
+        return out, True
+
+    return world_any
+
+
+def world_any(marker: jax.Array, keys: jax.Array, values: jax.Array, worldid: jax.Array, size: int) -> jax.Array:
+    """bool [size] for this environment: out[k] = any(values[i] for its contacts i with keys[i] == k).
+
+    Args:
+      marker: any array of this environment's data (e.g. ``data.qpos``); it tells the batching rule
+        how many environments the batch holds.
+      keys: int [naconmax] in [0, size); values: bool [naconmax] (False for unfilled slots);
+      worldid: int [naconmax], each contact's environment in the batch.
+    """
+    return _world_any_fn(int(size))(marker, keys, values, worldid)
+
+
+def contacts(data) -> tuple[jax.Array, ...]:
+    """(geom1, geom2, dist, filled, worldid) of a Warp data's shared contact buffer, each [naconmax]."""
+    imp = data._impl
+    geom = imp.contact__geom
+    n = geom.shape[0]
+    filled = jnp.arange(n) < imp.nacon.reshape(-1)[0]
+    return geom[:, 0], geom[:, 1], imp.contact__dist, filled, imp.contact__worldid
