@@ -182,6 +182,12 @@ def bench_render(args, results):
             )
 
 
+def _warp_version() -> str:
+    import warp
+
+    return warp.__version__
+
+
 def random_rollout(env, steps: int):
     """One env's ``steps`` control steps under uniform random actions in [-0.5, 0.5] (vmap it)."""
 
@@ -234,6 +240,7 @@ def bench_env(args, results, part: str):
             "steps_per_call": steps,
             "physics_overrides": dict(args.physics),
             "impl": args.impl,  # MJX's implementation of the physics (envs/warp_impl.py)
+            "warp": _warp_version() if args.impl == "warp" else None,
             "linalg": small_linalg.choice_from_env(),  # WAVELET_JAX_LINALG (envs/small_linalg.py)
             "solver_loop": solver_loop.choice_from_env(),  # WAVELET_JAX_SOLVER_LOOP (envs/solver_loop.py)
         }

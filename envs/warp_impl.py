@@ -41,6 +41,10 @@ def check_impl(impl: str) -> str:
             installed = bool(mjx_warp.WARP_INSTALLED)
         except ImportError:
             installed = False
+        if installed:
+            import warp
+
+            warp.config.log_level = warp.LOG_WARNING  # no line per kernel module loaded
         if not installed:
             raise RuntimeError(
                 "impl='warp' needs the packages warp-lang and mujoco-warp (pip install -e '.[warp]'); "
