@@ -40,6 +40,9 @@ flags.DEFINE_string("execution", None, "How predicted chunks become actions: ens
 flags.DEFINE_integer("episode_length", None, "Control steps per test episode (default: the run's, else the task's).")
 flags.DEFINE_integer("recorder_seed", None, "--policy scripted: run the recorder's attempts of this seed "
                      "(envs.record) instead of the --eval_seed test episodes.")
+flags.DEFINE_enum("physics_impl", "jax", ["jax", "warp"], "MJX's implementation of the physics: jax (any "
+                  "machine) or warp (MuJoCo Warp's kernels, for NVIDIA GPUs; needs warp-lang: pip install -e "
+                  "'.[warp]').")
 FLAGS = flags.FLAGS
 
 
@@ -60,7 +63,7 @@ def main(argv):
             r = evaluate_scripted(FLAGS.task, episodes=FLAGS.episodes, image_size=(h, w), cameras=cams,
                                   video=FLAGS.video, out=FLAGS.out, table_color=FLAGS.table_color,
                                   batch_size=FLAGS.batch_size or 50, episode_length=FLAGS.episode_length,
-                                  recorder_seed=FLAGS.recorder_seed,
+                                  recorder_seed=FLAGS.recorder_seed, physics_impl=FLAGS.physics_impl,
                                   eval_seed=10_000 if FLAGS.eval_seed is None else FLAGS.eval_seed)
         elif FLAGS.sweep:
             r = sweep(FLAGS.sweep, out=FLAGS.out or "runs/sweep", episodes=FLAGS.episodes, seeds=FLAGS.seeds,
@@ -73,7 +76,7 @@ def main(argv):
                                  table_color=FLAGS.table_color, wpm_occlusion=FLAGS.wpm_occlusion, video=FLAGS.video,
                                  out=FLAGS.out, batch_size=FLAGS.batch_size, task=FLAGS.task, eval_seed=FLAGS.eval_seed,
                                  cameras=FLAGS.cameras, episode_length=FLAGS.episode_length,
-                                 execution=FLAGS.execution)
+                                 execution=FLAGS.execution, physics_impl=FLAGS.physics_impl)
         else:
             raise EvaluationError("give --workdir, --sweep or --policy scripted --task T")
     except (EvaluationError, ArgumentValueError) as e:

@@ -234,6 +234,8 @@ def test_bad_input_errors(smoke_workdir, tmp_path, no_rollout):
     assert "--video" in err(video=-1)
     for bad in ("chunk:0", "chunk:x", "ensemble:-1", "nearest"):
         assert f"--execution {bad!r}" in err(execution=bad)
+    msg = err(physics_impl="mjwarp")
+    assert "--physics_impl" in msg and "'mjwarp'" in msg and "'warp'" in msg
 
 
 def test_execution_override_reaches_the_rollout(smoke_workdir, monkeypatch):

@@ -121,6 +121,17 @@ def _env_overrides(config, table_color, occlusion, episode_length=None) -> dict:
     return env_cfg
 
 
+def _impl_overrides(physics_impl: str, batch_size: int) -> dict:
+    """envs.make arguments for MJX's implementation of the physics (``envs/warp_impl.py``)."""
+    from envs import warp_impl
+
+    try:
+        warp_impl.check_impl(physics_impl)
+    except (ValueError, RuntimeError) as e:
+        raise EvaluationError(f"--physics_impl: {e}") from None
+    return {} if physics_impl == "jax" else {"impl": physics_impl, "max_worlds": int(batch_size)}
+
+
 def _write_outputs(out: Path, title: str, table: dict, extra: dict, frames=None, curves=None, stage_names=(), fps=20) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     result = dict(extra, title=title, table=table)
@@ -164,17 +175,21 @@ def evaluate_workdir(
     episode_length: int | None = None,
     progress: bool = True,
     execution: str | None = None,
+    physics_impl: str = "jax",
 ) -> dict:
     """Evaluates each selected seed of a workdir on the same ``episodes`` test episodes.
 
     ``episode_length``: control steps per test episode (default: the run config's ``env``, else
     the task's own length). ``execution``: how predicted chunks become actions (``parse_execution``;
     default: the run config's ``eval.execution``); an override writes to ``eval/<checkpoint>_<tag>``
-    unless ``out`` is given. Raises ``EvaluationError`` for bad input before any simulation.
+    unless ``out`` is given. ``physics_impl``: MJX's implementation of the physics, ``jax`` or
+    ``warp`` (MuJoCo Warp's kernels on an NVIDIA GPU; ``envs/warp_impl.py``). Raises
+    ``EvaluationError`` for bad input before any simulation.
     """
     p = _prepare(workdir, episodes=episodes, seeds=seeds, checkpoint=checkpoint, table_color=table_color,
                  wpm_occlusion=wpm_occlusion, video=video, batch_size=batch_size, task=task, cameras=cameras,
-                 eval_seed=eval_seed, episode_length=episode_length, execution=execution)
+                 eval_seed=eval_seed, episode_length=episode_length, execution=execution,
+                 physics_impl=physics_impl)
     workdir, config, pol, env = p["workdir"], p["config"], p["pol"], p["env"]
     per_seed, frames, curves, t0 = [], None, None, time.time()
     bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
@@ -196,7 +211,7 @@ def evaluate_workdir(
         "checkpoint": pol.source, "step": pol.step, "episodes": episodes, "eval_seed": p["eval_seed"],
         "execution": p["execution"].__dict__, "table_color": table_color or config.env.get("table_color", "default"),
         "wpm_occlusion": list(occlusion) if occlusion else None, "wall_time_s": time.time() - t0,
-        "seed_wall_time_s": seed_wall, "device": jax.devices()[0].device_kind,
+        "seed_wall_time_s": seed_wall, "device": jax.devices()[0].device_kind, "physics_impl": env.impl,
     }
     if out is None:
         out = workdir / "eval" / (pol.source if override is None else f"{pol.source}_{execution_tag(override)}")
@@ -220,7 +235,8 @@ def precompile_workdir(workdir: str | os.PathLike, *, episodes: int = 100, check
 
 
 def _prepare(workdir, *, episodes, seeds="all", checkpoint="best", table_color=None, wpm_occlusion=None, video=0,
-             batch_size=None, task=None, cameras=None, eval_seed=None, episode_length=None, execution=None) -> dict:
+             batch_size=None, task=None, cameras=None, eval_seed=None, episode_length=None, execution=None,
+             physics_impl="jax") -> dict:
     """Checks the arguments, loads the policy and builds the env and the jitted rollout of an evaluation."""
     from wavelet_jax.train import checkpoint as ckpt
 
@@ -257,11 +273,11 @@ def _prepare(workdir, *, episodes, seeds="all", checkpoint="best", table_color=N
     except ckpt.CheckpointError as e:
         raise EvaluationError(str(e)) from None
 
-    env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
-                    **_env_overrides(config, table_color, occlusion, episode_length))
-    ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
     run_exec = override or execution_of(config)
     bs = int(batch_size or min(episodes, config.eval.get("batch_size", 50)))
+    env = envs.make(config.task, image_size=tuple(config.image_size), cameras=tuple(config.cameras),
+                    **_env_overrides(config, table_color, occlusion, episode_length), **_impl_overrides(physics_impl, bs))
+    ctrl = PolicyController(pol.pdef, pol.stats, tuple(config.cameras))
     rollout = make_rollout(env, ctrl, run_exec, video_episodes=min(video, bs))
     eval_seed = int(config.eval.get("seed", 10_000) if eval_seed is None else eval_seed)
     return {"workdir": workdir, "config": config, "pol": pol, "env": env, "rollout": rollout, "batch_size": bs,
@@ -270,7 +286,8 @@ def _prepare(workdir, *, episodes, seeds="all", checkpoint="best", table_color=N
 
 def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), cameras=("top",), video: int = 0,
                       out=None, batch_size: int = 50, eval_seed: int = 10_000, table_color=None,
-                      episode_length: int | None = None, recorder_seed: int | None = None, progress=True) -> dict:
+                      episode_length: int | None = None, recorder_seed: int | None = None, progress=True,
+                      physics_impl: str = "jax") -> dict:
     """The scripted policy through the same harness (the upper bound).
 
     ``cameras=()`` runs physics only (no images, no video). ``recorder_seed``: run the recorder's
@@ -290,9 +307,10 @@ def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), 
     overrides = {"table_color": table_color} if table_color else {}
     if episode_length is not None:
         overrides["episode_length"] = int(episode_length)
-    env = envs.make(task, image_size=tuple(image_size), cameras=tuple(cameras), render=bool(cameras), **overrides)
-    ctrl = scripted.ScriptedController(env)
     bs = min(batch_size, episodes)
+    env = envs.make(task, image_size=tuple(image_size), cameras=tuple(cameras), render=bool(cameras), **overrides,
+                    **_impl_overrides(physics_impl, bs))
+    ctrl = scripted.ScriptedController(env)
     rollout = make_rollout(env, ctrl, Execution("chunk", chunk_steps=1), video_episodes=min(video, bs))
     keys = None
     if recorder_seed is not None:
@@ -308,7 +326,8 @@ def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), 
              "recorder_seed": recorder_seed, "episode_length": env.episode_length,
              "image_size": list(image_size) if cameras else None, "cameras": list(cameras),
              "failures": [int(i) for i in np.flatnonzero(~res["stages"].all(axis=1))],
-             "wall_time_s": time.time() - t0, "device": jax.devices()[0].device_kind}
+             "wall_time_s": time.time() - t0, "device": jax.devices()[0].device_kind,
+             "physics_impl": env.impl}
     out = Path(out) if out is not None else Path("runs") / f"scripted_{task}" / "eval"
     return _write_outputs(out, f"scripted / {task}", table, extra, res.get("frames"), res.get("stage_curve"),
                           env.stage_names, fps=int(round(1.0 / env.control_dt)))
