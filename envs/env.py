@@ -132,8 +132,8 @@ class Env:
         blacks out part of each background image (not the live images).
       physics: scene.Physics; further keyword arguments override its fields (timestep=0.004, ...).
       impl: MJX's implementation of the physics: "jax" (default; any backend, bit-reproducible on a
-        CPU) or "warp" (MuJoCo Warp's kernels, for NVIDIA GPUs; needs warp-lang and mujoco-warp, and
-        one jax.vmap over environments; see envs/warp_impl.py).
+        CPU) or "warp" (MuJoCo Warp's kernels, for NVIDIA GPUs; needs warp-lang, and one jax.vmap
+        over environments; see envs/warp_impl.py).
       max_worlds: impl="warp" only: the most environments one vmapped batch may hold (it sizes the
         batch's shared contact buffer).
     """
@@ -473,35 +473,29 @@ class Env:
     # --------------------------------------------------------------------------------------------
     # Contacts and rendering.
 
+    def _contacts(self, data: mjx.Data):
+        """(geom1, geom2, dist, any_by) of this environment's contacts (see warp_impl.contacts)."""
+        if self.impl == "warp":
+            return warp_impl.contacts(data)
+        c = data._impl.contact
+        return c.geom1, c.geom2, c.dist, task_base.any_by_key
+
     def touch_matrix(self, data: mjx.Data) -> jax.Array:
         """bool [G+1, G+1]: which contact groups (env.contact_groups.names, + "none") touch."""
-        if self.impl == "warp":
-            g1, g2, dist, filled, world = warp_impl.contacts(data)
-            g = len(self.contact_groups.names) + 1
-            gog = jnp.asarray(self.contact_groups.group_of_geom)
-            active = filled & (dist < task_base.TOUCH_TOLERANCE)
-            t = warp_impl.world_any(data.qpos, gog[g1] * g + gog[g2], active, world, g * g).reshape(g, g)
-            return t | t.T
-        c = data._impl.contact
-        return self.contact_groups.touch_matrix(c.geom1, c.geom2, c.dist)
+        g1, g2, dist, any_by = self._contacts(data)
+        return self.contact_groups.touch_matrix(g1, g2, dist, any_by=any_by)
 
     def _disturbed_now(self, data: mjx.Data) -> jax.Array:
         """bool [n_obj]: each object has a contact with anything but the table this step."""
-        if self.impl == "warp":
-            g1, g2, dist, filled, world = warp_impl.contacts(data)
-            active = filled & (dist < task_base.TOUCH_TOLERANCE)
-        else:
-            c = data._impl.contact
-            g1, g2, active = c.geom1, c.geom2, c.dist < task_base.TOUCH_TOLERANCE
+        g1, g2, dist, any_by = self._contacts(data)
+        active = dist < task_base.TOUCH_TOLERANCE
         obj = jnp.asarray(self._object_of_geom)
         table = jnp.asarray(self._table_geom_mask)
         o1, o2 = obj[g1], obj[g2]
-        n = len(self.object_names)
+        n = len(self.object_names)  # key n collects "not an object"
         keys = jnp.concatenate([jnp.where(o1 < 0, n, o1), jnp.where(o2 < 0, n, o2)])
         values = jnp.concatenate([active & ~table[g2], active & ~table[g1]])
-        if self.impl == "warp":  # index n collects "not an object"
-            return warp_impl.world_any(data.qpos, keys, values, jnp.concatenate([world, world]), n + 1)[:n]
-        return jnp.zeros(n + 1, bool).at[keys].max(values)[:n]
+        return any_by(keys, values, n + 1)[:n]
 
     def _query(self, data: mjx.Data, touch: jax.Array) -> task_base.Query:
         pos = {n: data.xpos[b] for n, b in self.ids.object_body.items()}

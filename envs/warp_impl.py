@@ -1,8 +1,9 @@
 """MJX's Warp implementation of the physics (``envs.make(task, impl="warp")``), for NVIDIA GPUs.
 
 MJX runs a model either as JAX code (``impl="jax"``, the default: any backend, bit-reproducible on
-a CPU) or through MuJoCo Warp's CUDA kernels (``impl="warp"``: ``mujoco-warp`` and ``warp-lang``
-installed, ``pip install -e '.[warp]'``; Warp also runs on a CPU, slowly, which the tests use).
+a CPU) or through MuJoCo Warp's CUDA kernels (``impl="warp"``: ``warp-lang`` installed, ``pip
+install -e '.[warp]'``; MJX carries its own copy of MuJoCo Warp). Warp also compiles its kernels
+for a CPU, which the tests use.
 The Warp data differ from the JAX data in one way that the environment sees: contacts are not
 per environment. All environments of a vmapped batch share one contact buffer of ``naconmax``
 slots (``max_worlds`` times the per-environment capacity of the JAX implementation), in which each
@@ -16,8 +17,9 @@ the contacts, so the order of the buffer does not change them.
 
 Limits of the Warp path: one level of ``jax.vmap`` over environments (MuJoCo Warp numbers the
 environments of nested vmaps as one flat batch, which the rule cannot split again); at most
-``max_worlds`` environments per batch; the physics is not bit-reproducible run to run (contacts are
-collected with atomic operations), so recorded datasets and the determinism tests use ``impl="jax"``.
+``max_worlds`` environments per batch; on a GPU the physics need not be bit-reproducible run to run
+(contacts are collected with atomic operations), so recorded datasets and the determinism tests use
+``impl="jax"``.
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ def check_impl(impl: str) -> str:
             warp.config.log_level = warp.LOG_WARNING  # no line per kernel module loaded
         if not installed:
             raise RuntimeError(
-                "impl='warp' needs the packages warp-lang and mujoco-warp (pip install -e '.[warp]'); "
-                "they are not importable here. impl='jax' (the default) needs neither."
+                "impl='warp' needs the package warp-lang (pip install -e '.[warp]'), which is not "
+                "importable here; impl='jax' (the default) does not."
             )
     return impl
 
@@ -87,10 +89,19 @@ def world_any(marker: jax.Array, keys: jax.Array, values: jax.Array, worldid: ja
     return _world_any_fn(int(size))(marker, keys, values, worldid)
 
 
-def contacts(data) -> tuple[jax.Array, ...]:
-    """(geom1, geom2, dist, filled, worldid) of a Warp data's shared contact buffer, each [naconmax]."""
+def contacts(data):
+    """(geom1, geom2, dist, any_by) of this environment's contacts in a Warp data's shared buffer.
+
+    geom1, geom2, dist: [naconmax], with dist = inf in the unfilled slots; any_by(keys, values, size)
+    -> bool [size]: whether any of this environment's contacts i with keys[i] == k has values[i]
+    (keys and values per slot, or per slot repeated: [r * naconmax]).
+    """
     imp = data._impl
-    geom = imp.contact__geom
-    n = geom.shape[0]
-    filled = jnp.arange(n) < imp.nacon.reshape(-1)[0]
-    return geom[:, 0], geom[:, 1], imp.contact__dist, filled, imp.contact__worldid
+    geom, world = imp.contact__geom, imp.contact__worldid
+    filled = jnp.arange(geom.shape[0]) < imp.nacon.reshape(-1)[0]
+    dist = jnp.where(filled, imp.contact__dist, jnp.inf)
+
+    def any_by(keys, values, size):
+        return world_any(data.qpos, keys, values, jnp.tile(world, keys.shape[0] // world.shape[0]), size)
+
+    return geom[:, 0], geom[:, 1], dist, any_by

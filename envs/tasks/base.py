@@ -197,15 +197,22 @@ class ContactGroups:
         except ValueError:
             raise KeyError(f"unknown contact group {name!r}; known: {self.names}") from None
 
-    def touch_matrix(self, contact_geom1, contact_geom2, contact_dist, tol: float = TOUCH_TOLERANCE):
-        """bool [G+1, G+1] symmetric: whether groups a and b have a contact with dist < tol."""
+    def touch_matrix(self, contact_geom1, contact_geom2, contact_dist, tol: float = TOUCH_TOLERANCE, any_by=None):
+        """bool [G+1, G+1] symmetric: whether groups a and b have a contact with dist < tol.
+
+        any_by: how per-contact flags become per-key flags (default ``any_by_key``; the Warp physics
+        passes one that keeps to this environment's contacts, envs/warp_impl.py).
+        """
         g = len(self.names) + 1
         gog = jnp.asarray(self.group_of_geom)
-        a = gog[contact_geom1]
-        b = gog[contact_geom2]
-        active = contact_dist < tol
-        t = jnp.zeros((g, g), dtype=bool).at[a, b].max(active)
+        key = gog[contact_geom1] * g + gog[contact_geom2]
+        t = (any_by or any_by_key)(key, contact_dist < tol, g * g).reshape(g, g)
         return t | t.T
+
+
+def any_by_key(keys: jax.Array, values: jax.Array, size: int) -> jax.Array:
+    """bool [size]: out[k] = any(values[i] for i with keys[i] == k)."""
+    return jnp.zeros(size, bool).at[keys].max(values)
 
 
 @dataclasses.dataclass(frozen=True)
