@@ -15,7 +15,8 @@
 # sim:   bench/sim_throughput.py, insertion, 1024 envs (4096 for two variants), 120x160 top camera, for
 #        MJX's solver loop as a while loop or with a fixed trip count (envs/solver_loop.py), XLA's loops as
 #        CUDA-graph command buffers or not, the small linear algebra as library calls or unrolled
-#        (envs/small_linalg.py), and ls_iterations=3. SIM_PROFILE=N traces N more calls of each row
+#        (envs/small_linalg.py), ls_iterations=3, and MJX's Warp physics (warp: --impl warp, which
+#        needs warp-lang). SIM_PROFILE=N traces N more calls of each row
 #        (bench/sim_throughput.py --profile: where the GPU's time goes).
 # train: bench/train_throughput.py at 480x640, batch 32, bfloat16, one background per step: one seed
 #        (timed, then 3 traced steps: where the time goes), then one seed with frozen BatchNorm; 4 and
@@ -61,7 +62,7 @@ job() {  # name command...: run in the background under LIMIT, log to $R/name.lo
     echo "$name rc=$? at $((SECONDS - T0))s" >>"$R/progress" ) &
   PIDS+=($!)
 }
-sim() {  # name linalg solver-loop xla-flags batches physics
+sim() {  # name linalg solver-loop xla-flags batches physics [impl]
   [ -n "${REGISTER:-}" ] && { SIM_NAMES+=" $1"; return 0; }
   case ",${SIM_VARIANTS:-$1}," in *",$1,"*) ;; *) return 0 ;; esac  # SIM_VARIANTS: only these names
   local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_LINALG="$2" WAVELET_JAX_SOLVER_LOOP="$3")
@@ -69,7 +70,7 @@ sim() {  # name linalg solver-loop xla-flags batches physics
   [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")  # never a blank XLA_FLAGS: XLA reads that as a file name
   job "sim_$1" env "${vars[@]}" \
     python bench/sim_throughput.py --task "$SIM_TASK" --parts physics,combined --batch "$5" --res 120x160 \
-    --seconds 2 --physics "$6" --profile "${SIM_PROFILE:-0}" --out "$R/sim_throughput_${GPU}_parallel_$1.json"
+    --seconds 2 --physics "$6" --impl "${7:-jax}" --profile "${SIM_PROFILE:-0}" --out "$R/sim_throughput_${GPU}_parallel_$1.json"
 }
 sim_variants() {  # the simulation variants: the one list of their names and settings
   sim while_library "" while "" "$SIM_BATCH" ""
@@ -80,6 +81,7 @@ sim_variants() {  # the simulation variants: the one list of their names and set
   sim fixed_unrolled unrolled fixed "" "$SIM_BATCH" ""
   sim fixed_unrolled_cmdbuf unrolled fixed "$CB" "$SIM_BATCHES" ""
   sim fixed_unrolled_cmdbuf_ls3 unrolled fixed "$CB" "$SIM_BATCH" ls_iterations=3
+  sim warp "" while "" "$SIM_BATCHES" "" warp  # MJX's Warp physics (needs warp-lang; envs/warp_impl.py)
 }
 train_variant() {  # name pointwise-mode model-variant xla-flags: a one-seed train row (phase variants)
   [ -n "${REGISTER:-}" ] && { TRAIN_NAMES+=" $1"; return 0; }

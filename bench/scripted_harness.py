@@ -4,6 +4,7 @@
     python bench/scripted_harness.py --tasks transfer_cube --episodes 100
     python bench/scripted_harness.py --image 120x160                   # with rendering (the eval setting)
     python bench/scripted_harness.py --tasks insertion --merge         # add a task to the JSON
+    python bench/scripted_harness.py --physics-impl warp               # the same episodes on MJX's Warp physics
 
 Runs ``evaluate_scripted`` (what ``python evaluate.py --policy scripted --task T --cameras none
 --recorder_seed 0`` runs) on the recorder's attempts 0 .. N-1 of ``--seed`` (envs.record.attempt_key),
@@ -63,6 +64,9 @@ def main(argv=None) -> int:
     p.add_argument("--tolerance", type=float, default=2.0, help="allowed difference, points")
     p.add_argument("--out", default=None, help="JSON path (default bench/results/scripted_harness_<backend>.json)")
     p.add_argument("--merge", action="store_true", help="keep the other tasks already in --out")
+    p.add_argument("--physics-impl", choices=("jax", "warp"), default="jax",
+                   help="MJX's implementation of the physics in the harness: jax (the recorder's) or warp "
+                        "(needs warp-lang; envs/warp_impl.py); the reference stays the recorder's")
     args = p.parse_args(argv)
     backend = jax.default_backend()
     out = args.out or os.path.join("bench", "results", f"scripted_harness_{backend}.json")
@@ -86,7 +90,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
             r = evaluate_scripted(task, episodes=args.episodes, image_size=image, cameras=cameras,
-                                  batch_size=args.batch, recorder_seed=args.seed, out=tmp)
+                                  batch_size=args.batch, recorder_seed=args.seed, out=tmp,
+                                  physics_impl=args.physics_impl)
         row = {"episodes": args.episodes, "episode_length": r["episode_length"], "table": r["table"],
                "total_s": time.perf_counter() - t0, "run_s": r["wall_time_s"]}
         row.update(compare(task, r, ref, args.tolerance))

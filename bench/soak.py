@@ -53,7 +53,8 @@ def random_walk_chunk(env, steps: int, rho: float, sigma: float, gripper_sigma: 
 
 
 def soak_task(task: str, n_envs: int, n_steps: int, chunk: int, seed: int, tolerance: float, args) -> dict:
-    env = envs.make(task, render=False, **args.physics)
+    impl = {} if args.impl == "jax" else {"impl": args.impl, "max_worlds": n_envs}  # envs/warp_impl.py
+    env = envs.make(task, render=False, **impl, **args.physics)
     run = jax.jit(jax.vmap(random_walk_chunk(env, chunk, args.rho, args.sigma, args.gripper_sigma)))
     reset = jax.jit(jax.vmap(env.reset))
     key_reset, key_walk = jax.random.split(jax.random.PRNGKey(seed))
@@ -96,6 +97,7 @@ def soak_task(task: str, n_envs: int, n_steps: int, chunk: int, seed: int, toler
     ok = nan_step is None and all(o["max_shift_untouched_m"] <= tolerance for o in per_object.values())
     return {
         "task": task,
+        "impl": env.impl,
         "envs": n_envs,
         "control_steps": steps_done,
         "physics_steps_per_control_step": env.n_substeps,
@@ -123,6 +125,8 @@ def main(argv=None) -> int:
     parser.add_argument("--tolerance", type=float, default=0.002, help="allowed drift of untouched objects, m (default 0.002)")
     parser.add_argument("--physics", type=parse_physics, default={}, metavar="K=V,...",
                         help="scalar scene.Physics fields to override, e.g. timestep=0.01 (default: the tuned scene)")
+    parser.add_argument("--impl", choices=("jax", "warp"), default="jax",
+                        help="MJX's implementation of the physics: jax (default) or warp (needs warp-lang; envs/warp_impl.py)")
     parser.add_argument("--out", default=None, help="JSON path (default bench/results/soak_<backend>.json)")
     args = parser.parse_args(argv)
 

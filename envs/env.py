@@ -167,6 +167,8 @@ class Env:
         self.max_worlds = max_worlds
         # The implementation is always named: with impl left out, MJX may pick Warp on an NVIDIA GPU.
         self.mjx_model = mjx.put_model(self.mj_model, impl=self.impl)
+        if self.impl == "warp":
+            self.mjx_model = warp_impl.quiet_iteration_limits(self.mjx_model)
 
         if control_hz <= 0:
             raise ValueError(f"control_hz must be positive, got {control_hz}")

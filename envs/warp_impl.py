@@ -55,6 +55,18 @@ def check_impl(impl: str) -> str:
     return impl
 
 
+def quiet_iteration_limits(mjx_model):
+    """`mjx_model` (impl="warp") without Warp's printed warning for each step whose solver or line
+    search used all of its iterations: the JAX physics stops there silently too, and the tuned scene
+    does so by design (``scene.Physics.iterations``). Warp's other overflow warnings (constraint rows,
+    contacts, NaN accelerations) stay on."""
+    from mujoco.mjx.third_party.mujoco_warp._src import types as mjwp_types
+
+    limits = int(mjwp_types.OverflowType.ITERATIONS | mjwp_types.OverflowType.LS_ITERATIONS)
+    warn = int(mjx_model.opt._impl.warn_overflow)
+    return mjx_model.tree_replace({"opt._impl.warn_overflow": warn & ~limits})
+
+
 @functools.lru_cache(maxsize=None)
 def _world_any_fn(size: int):
     @jax.custom_batching.custom_vmap
