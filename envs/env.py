@@ -41,7 +41,7 @@ class EnvState:
     [H, W, 3]}}; reward: f32 [] (ACT's 0-4 reward of this step); done: bool []; metrics: {"stages":
     bool [3], "conditions": bool [3] (this step's, before latching), "reward": f32 [], "max_reward":
     f32 [], "success": bool []}; info: {"step": i32 [], "table_rgba": f32 [4], "spawn": f32 [n_obj, 3],
-    "disturbed": bool [n_obj] (touched by a pad or another object so far), "task": task counters}.
+    "disturbed": bool [n_obj] (touched by a pad or another object in any substep so far), "task": task counters}.
     """
 
     data: mjx.Data
@@ -433,26 +433,40 @@ class Env:
 
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         """Apply `action` [14] and advance the physics by one control period (n_substeps MJX steps)."""
+        return self._advance(data, action, track_contacts=False)[0]
+
+    def _advance(self, data: mjx.Data, action: jax.Array, track_contacts: bool = True):
+        """physics_step, and bool [n_obj]: the objects that had a contact with anything but the table
+        in any substep (all False unless track_contacts). A touch can begin and end between two
+        control steps (a pad brushing an object in a few milliseconds), so reading the contacts of
+        the last substep alone would miss it."""
         data = data.replace(ctrl=self.ctrl_from_action(action))
 
-        def substep(d, _):
-            return mjx.step(self.mjx_model, d), None
+        def substep(carry, _):
+            d, disturbed = carry
+            d = mjx.step(self.mjx_model, d)
+            if track_contacts:
+                # mjx.step's contacts are those of the position it starts from: over the substeps of
+                # successive control steps, every position the physics passes through is read once.
+                disturbed = disturbed | self._disturbed_now(d)
+            return (d, disturbed), None
 
         # WAVELET_JAX_SOLVER_LOOP=fixed gives the solver's loop a fixed trip count: envs/solver_loop.py.
+        init = (data, jnp.zeros(len(self.object_names), bool))
         with solver_loop.loop_context(int(self.mjx_model.opt.iterations)):
-            data, _ = jax.lax.scan(substep, data, None, length=self.n_substeps)
-        return data
+            (data, disturbed), _ = jax.lax.scan(substep, init, None, length=self.n_substeps)
+        return data, disturbed
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """One control step: physics, observations, stage flags, reward, done."""
-        data = self.physics_step(state.data, action)
+        data, disturbed_now = self._advance(state.data, action)
         touch = self.touch_matrix(data)
         query = self._query(data, touch)
         conditions, reward_i, carry = self.task.evaluate(query, state.info["task"], self.control_dt)
         stages = task_base.latch_stages(state.metrics["stages"], conditions)
         reward = reward_i.astype(jnp.float32)
 
-        disturbed = state.info["disturbed"] | self._disturbed_now(data)
+        disturbed = state.info["disturbed"] | disturbed_now
 
         step = state.info["step"] + 1
         qpos_obs = self.qpos_obs(data.qpos)

@@ -87,3 +87,31 @@ def test_warp_physics_follows_the_jax_physics(pair):
     for key in ("images", "background"):
         diff = np.abs(np.asarray(sw.obs[key]["top"], np.int16) - np.asarray(sj.obs[key]["top"], np.int16))
         assert (diff > 8).mean() < 0.01, key
+
+
+def test_a_brief_touch_disturbs_only_its_own_environment(pair):
+    """Environment 0 starts with the left pads on the cube's faces and opens the gripper, leaving
+    the cube within the control step; environment 1 holds its start pose. In both implementations
+    only environment 0's cube counts as disturbed, read from the contacts of every substep."""
+    import ik_helpers
+    from envs import scene
+    from envs.tasks import transfer_cube
+
+    out = {}
+    for name, env in zip(("jax", "warp"), pair):
+        cube = np.array([-0.05, 0.5, transfer_cube.CUBE_HALF])
+        brush, arms = ik_helpers.grasp_qpos(env, {"left": (cube, transfer_cube.CUBE_HALF + scene.PAD_INSET)}, cube[None])
+        arms[6] = 1.0  # open
+        s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), 2))
+        qpos = np.asarray(s.data.qpos).copy()
+        qpos[0] = brush
+        actions = np.stack([arms, np.asarray(env.start_action())])
+        s = jax.vmap(env.set_state)(s, jnp.asarray(qpos), None, jnp.asarray(actions))
+        s = jax.jit(jax.vmap(env.step))(s, jnp.asarray(actions))
+        g = env.contact_groups
+        touch = np.asarray(jax.vmap(env.touch_matrix)(s.data))
+        pads = touch[:, g.index("left/left_pad"), g.index("cube")] | touch[:, g.index("left/right_pad"), g.index("cube")]
+        out[name] = (np.asarray(s.info["disturbed"])[:, 0], pads)
+    for name, (disturbed, pads) in out.items():
+        assert not pads.any(), name  # no touch left at the end of the step
+        assert disturbed.tolist() == [True, False], name
