@@ -502,7 +502,7 @@ class Env:
         return self.contact_groups.touch_matrix(g1, g2, dist, any_by=any_by)
 
     def _disturbed_now(self, data: mjx.Data) -> jax.Array:
-        """bool [n_obj]: each object has a contact with anything but the table this step."""
+        """bool [n_obj]: each object has a contact with anything but the table among `data`'s contacts."""
         g1, g2, dist, any_by = self._contacts(data)
         active = dist < task_base.TOUCH_TOLERANCE
         obj = jnp.asarray(self._object_of_geom)
