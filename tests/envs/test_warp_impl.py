@@ -60,18 +60,21 @@ def test_bad_impl_and_max_worlds_are_clear():
 def pair():
     pytest.importorskip("warp", reason="impl='warp' needs warp-lang (pip install -e '.[warp]')")
     kw = dict(image_size=(24, 32), cameras=("top",))
-    return envs.make("transfer_cube", **kw), envs.make("transfer_cube", impl="warp", max_worlds=4, **kw)
+    out = {}
+    for name, impl in (("jax", {}), ("warp", {"impl": "warp", "max_worlds": 4})):
+        env = envs.make("transfer_cube", **impl, **kw)
+        # Compiled once per implementation and batch shape, shared by the tests below.
+        out[name] = (env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)))
+    return out
 
 
 def test_warp_physics_follows_the_jax_physics(pair):
     """Same resets and actions: both implementations hold the arms, see the same contacts and images."""
-    env_jax, env_warp = pair
     keys = jax.random.split(jax.random.key(5), 3)
-    actions = jnp.tile(env_jax.start_action(), (3, 1)).at[:, 1].add(0.1)  # both shoulders move a little
+    actions = jnp.tile(pair["jax"][0].start_action(), (3, 1)).at[:, 1].add(0.1)  # both shoulders move a little
     out = {}
-    for name, env in (("jax", env_jax), ("warp", env_warp)):
-        s = jax.jit(jax.vmap(env.reset))(keys)
-        step = jax.jit(jax.vmap(env.step))
+    for name, (env, reset, step) in pair.items():
+        s = reset(keys)
         for _ in range(6):
             s = step(s, actions)
         out[name] = (s, jax.vmap(env.touch_matrix)(s.data))
@@ -91,27 +94,26 @@ def test_warp_physics_follows_the_jax_physics(pair):
 
 def test_a_brief_touch_disturbs_only_its_own_environment(pair):
     """Environment 0 starts with the left pads on the cube's faces and opens the gripper, leaving
-    the cube within the control step; environment 1 holds its start pose. In both implementations
-    only environment 0's cube counts as disturbed, read from the contacts of every substep."""
+    the cube within the control step; environments 1 and 2 hold their start pose. In both
+    implementations only environment 0's cube counts as disturbed, read from the contacts of every
+    substep."""
     import ik_helpers
     from envs import scene
     from envs.tasks import transfer_cube
 
-    out = {}
-    for name, env in zip(("jax", "warp"), pair):
+    for name, (env, reset, step) in pair.items():
         cube = np.array([-0.05, 0.5, transfer_cube.CUBE_HALF])
-        brush, arms = ik_helpers.grasp_qpos(env, {"left": (cube, transfer_cube.CUBE_HALF + scene.PAD_INSET)}, cube[None])
+        pads_on_faces = {"left": (cube, transfer_cube.CUBE_HALF + scene.PAD_INSET)}
+        brush, arms = ik_helpers.grasp_qpos(env, pads_on_faces, cube[None])
         arms[6] = 1.0  # open
-        s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), 2))
+        s = reset(jax.random.split(jax.random.key(1), 3))
         qpos = np.asarray(s.data.qpos).copy()
         qpos[0] = brush
-        actions = np.stack([arms, np.asarray(env.start_action())])
-        s = jax.vmap(env.set_state)(s, jnp.asarray(qpos), None, jnp.asarray(actions))
-        s = jax.jit(jax.vmap(env.step))(s, jnp.asarray(actions))
+        actions = np.stack([arms, env.start_action(), env.start_action()])
+        s = jax.jit(jax.vmap(env.set_state))(s, jnp.asarray(qpos), None, jnp.asarray(actions))
+        s = step(s, jnp.asarray(actions))
         g = env.contact_groups
         touch = np.asarray(jax.vmap(env.touch_matrix)(s.data))
         pads = touch[:, g.index("left/left_pad"), g.index("cube")] | touch[:, g.index("left/right_pad"), g.index("cube")]
-        out[name] = (np.asarray(s.info["disturbed"])[:, 0], pads)
-    for name, (disturbed, pads) in out.items():
         assert not pads.any(), name  # no touch left at the end of the step
-        assert disturbed.tolist() == [True, False], name
+        assert np.asarray(s.info["disturbed"])[:, 0].tolist() == [True, False, False], name
