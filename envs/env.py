@@ -433,23 +433,21 @@ class Env:
 
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         """Apply `action` [14] and advance the physics by one control period (n_substeps MJX steps)."""
-        return self._advance(data, action, track_contacts=False)[0]
+        return self._advance(data, action)[0]  # under jit the unused contact flags are dropped before lowering
 
-    def _advance(self, data: mjx.Data, action: jax.Array, track_contacts: bool = True):
+    def _advance(self, data: mjx.Data, action: jax.Array):
         """physics_step, and bool [n_obj]: the objects that had a contact with anything but the table
-        in any substep (all False unless track_contacts). A touch can begin and end between two
-        control steps (a pad brushing an object in a few milliseconds), so reading the contacts of
-        the last substep alone would miss it."""
+        in any substep. A touch can begin and end between two control steps (a pad brushing an
+        object in a few milliseconds), so reading the contacts of the last substep alone would miss
+        it."""
         data = data.replace(ctrl=self.ctrl_from_action(action))
 
         def substep(carry, _):
             d, disturbed = carry
             d = mjx.step(self.mjx_model, d)
-            if track_contacts:
-                # mjx.step's contacts are those of the position it starts from: over the substeps of
-                # successive control steps, every position the physics passes through is read once.
-                disturbed = disturbed | self._disturbed_now(d)
-            return (d, disturbed), None
+            # mjx.step's contacts are those of the position it starts from: over the substeps of
+            # successive control steps, every position the physics passes through is read once.
+            return (d, disturbed | self._disturbed_now(d)), None
 
         # WAVELET_JAX_SOLVER_LOOP=fixed gives the solver's loop a fixed trip count: envs/solver_loop.py.
         init = (data, jnp.zeros(len(self.object_names), bool))

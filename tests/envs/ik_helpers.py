@@ -114,3 +114,15 @@ def pinch_position(env, qpos, arm: str) -> np.ndarray:
     d.qpos[:] = qpos
     mujoco.mj_kinematics(m, d)
     return d.site_xpos[env.ids.pinch_site[arm]].copy()
+
+
+def brush_start(env):
+    """(qpos [nq], action [14]) for a brief touch: the cube on the table at (-0.05, 0.5), the left
+    gripper top-down around it with its pads on the cube's faces, and an action that opens the
+    gripper at once (the pads leave the cube within the first control step). Transfer Cube only."""
+    from envs.tasks import transfer_cube
+
+    cube = np.array([-0.05, 0.5, transfer_cube.CUBE_HALF])
+    qpos, action = grasp_qpos(env, {"left": (cube, transfer_cube.CUBE_HALF + scene.PAD_INSET)}, cube[None])
+    action[6] = 1.0  # open
+    return qpos, action

@@ -139,15 +139,11 @@ def test_a_touch_within_one_control_step_disturbs_the_cube(h):
     """Pads on the faces of the cube on the table, gripper opened at once: they leave the cube
     within the first control step, so its last substep's contacts show no touch, yet the cube was
     touched and must count as disturbed."""
-    env = h.env
-    cube = np.array([-0.05, 0.5, transfer_cube.CUBE_HALF])
-    qpos, arms = ik_helpers.grasp_qpos(env, {"left": (cube, transfer_cube.CUBE_HALF + scene.PAD_INSET)}, cube[None])
-    command = arms.copy()
-    command[6] = 1.0  # open
+    qpos, command = ik_helpers.brush_start(h.env)
     state, trace = h.run(h.start(seed=0, qpos=qpos), np.tile(command, (2, 1)))
     left = h.touching(trace, "left/left_pad", "cube") | h.touching(trace, "left/right_pad", "cube")
     assert not left.any()  # gone by the end of the first control step
-    assert trace["disturbed"][:, env.object_names.index("cube")].all()
+    assert trace["disturbed"][:, h.env.object_names.index("cube")].all()
 
 
 @pytest.mark.parametrize("seed", [0, 1])

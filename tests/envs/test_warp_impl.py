@@ -98,14 +98,9 @@ def test_a_brief_touch_disturbs_only_its_own_environment(pair):
     implementations only environment 0's cube counts as disturbed, read from the contacts of every
     substep."""
     import ik_helpers
-    from envs import scene
-    from envs.tasks import transfer_cube
 
     for name, (env, reset, step) in pair.items():
-        cube = np.array([-0.05, 0.5, transfer_cube.CUBE_HALF])
-        pads_on_faces = {"left": (cube, transfer_cube.CUBE_HALF + scene.PAD_INSET)}
-        brush, arms = ik_helpers.grasp_qpos(env, pads_on_faces, cube[None])
-        arms[6] = 1.0  # open
+        brush, arms = ik_helpers.brush_start(env)
         s = reset(jax.random.split(jax.random.key(1), 3))
         qpos = np.asarray(s.data.qpos).copy()
         qpos[0] = brush
