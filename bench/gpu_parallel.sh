@@ -27,8 +27,10 @@
 #        can run: 1x1 convolutions as matrix products or cuDNN convolutions (WAVELET_JAX_POINTWISE),
 #        ResNet18's conv1 as one 7x7/2 convolution or space to depth (model.stem), the EfficientNet's
 #        depthwise convolutions as cuDNN's or shift-and-add (model.depthwise), frozen BatchNorm, and
-#        without XLA's command buffers (their trace names every fusion). TRAIN_VARIANTS: a comma list
-#        of the names below (default all of them).
+#        without XLA's command buffers (their trace names every fusion). The matrix-product rows run
+#        with XLA's Triton GEMM fusion off (--xla_gpu_enable_triton_gemm=false; with it on, jax 0.11.2's
+#        XLA aborts compiling them on an H100, docs/benchmarks.md); conv_nt is the default step with it
+#        off too, to compare with. TRAIN_VARIANTS: a comma list of the names below (default all of them).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
 # command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
 # For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
@@ -91,13 +93,15 @@ train_variant() {  # name pointwise-mode model-variant xla-flags: a one-seed tra
   [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")
   job "variant_$1" env "${vars[@]}" $(train "variant_$1" --dtypes= --seeds 1 --profile 3 ${3:+--variant $3})
 }
+NT="--xla_gpu_enable_triton_gemm=false"  # the dot rows need it: XLA's Triton GEMM fusion aborts on them
 train_variants() {  # the training-step variants: the one list of their names and settings
   train_variant conv conv "" ""
-  train_variant dot dot "" ""
-  train_variant dot_s2d dot model.stem=space_to_depth ""
-  train_variant dot_s2d_shift dot model.stem=space_to_depth,model.depthwise=shift ""
-  train_variant dot_s2d_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn ""
-  train_variant dot_s2d_no_cmdbuf dot model.stem=space_to_depth --xla_gpu_enable_command_buffer=
+  train_variant conv_nt conv "" "$NT"
+  train_variant dot dot "" "$NT"
+  train_variant dot_s2d dot model.stem=space_to_depth "$NT"
+  train_variant dot_s2d_shift dot model.stem=space_to_depth,model.depthwise=shift "$NT"
+  train_variant dot_s2d_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn "$NT"
+  train_variant dot_s2d_no_cmdbuf dot model.stem=space_to_depth "$NT --xla_gpu_enable_command_buffer="
 }
 SIM_NAMES=""; REGISTER=1 sim_variants
 TRAIN_NAMES=""; REGISTER=1 train_variants

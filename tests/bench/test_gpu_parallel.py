@@ -61,3 +61,35 @@ def test_unknown_seed_axis_is_refused_before_anything_runs(tmp_path):
                        env=dict(os.environ, OUT=str(tmp_path), SEED_AXES="vmap,pmap"), timeout=60)
     assert r.returncode == 2 and "SEED_AXES: unknown seed axis 'pmap'" in r.stderr
     assert not (tmp_path / "results").exists()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_variants_phase_runs_the_matrix_product_rows_without_triton_gemm(tmp_path):
+    # A stand-in `python` first on PATH records each row's command line and environment, so the
+    # wiring of the variants (pointwise mode, model variant, XLA flags) is checked without training.
+    shim = tmp_path / "bin"
+    shim.mkdir()
+    (shim / "python").write_text(
+        "#!/usr/bin/env bash\n"
+        'name=$(basename "${@: -1}" .json)\n'
+        'printf "%s\\n" "XLA_FLAGS=${XLA_FLAGS-<unset>}" "POINTWISE=${WAVELET_JAX_POINTWISE-<unset>}" "$*"'
+        ' > "$ROWS/$name.txt"\n')
+    (shim / "python").chmod(0o755)
+    rows = tmp_path / "rows"
+    rows.mkdir()
+    env = dict(os.environ, OUT=str(tmp_path / "out"), ROWS=str(rows), TRAIN_VARIANTS="conv,dot_s2d,dot_s2d_no_cmdbuf",
+               PATH=str(shim) + os.pathsep + os.environ.get("PATH", ""))
+    for k in ("XLA_FLAGS", "BENCH_TIMING_LOCK"):
+        env.pop(k, None)
+    r = subprocess.run(["bash", "bench/gpu_parallel.sh", "variants"], cwd=REPO, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    got = {p.stem.removeprefix("train_throughput_gpu_parallel_variant_"): p.read_text().splitlines()
+           for p in rows.glob("*.txt")}
+    assert sorted(got) == ["conv", "dot_s2d", "dot_s2d_no_cmdbuf"]
+    assert got["conv"][:2] == ["XLA_FLAGS=<unset>", "POINTWISE=conv"]  # the default step: XLA's own flags
+    assert got["dot_s2d"][:2] == ["XLA_FLAGS=--xla_gpu_enable_triton_gemm=false", "POINTWISE=dot"]
+    assert got["dot_s2d_no_cmdbuf"][0] == ("XLA_FLAGS=--xla_gpu_enable_triton_gemm=false "
+                                           "--xla_gpu_enable_command_buffer=")
+    assert "--variant model.stem=space_to_depth" in got["dot_s2d"][2]
+    assert "--seeds 1 --profile 3" in got["dot_s2d"][2]

@@ -155,3 +155,14 @@ def test_pointwise_dot_leaves_other_convolutions_and_a_bad_mode(xw, monkeypatch)
     monkeypatch.setenv(seed_conv.POINTWISE_ENV_VAR, "matmul")
     with pytest.raises(ValueError, match="WAVELET_JAX_POINTWISE='matmul' is not supported"):
         seed_conv.conv_general_dilated(x[0], w1, (1, 1), "VALID", dimension_numbers=DN2)
+
+
+def test_pointwise_dot_warns_on_a_gpu_with_triton_gemm_on(monkeypatch, recwarn):
+    warn = seed_conv._warn_if_triton_gemm_on.__wrapped__  # uncached: one call per case
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=2")
+    with pytest.warns(RuntimeWarning, match="XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"):
+        warn("gpu")
+    warn("cpu")  # XLA's CPU backend has no Triton GEMM fusion: nothing to say
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=2 --xla_gpu_enable_triton_gemm=false")
+    warn("gpu")
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]

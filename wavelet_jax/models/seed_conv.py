@@ -25,12 +25,17 @@ input pixels (``_pointwise_dot``): the same sums in another order. On a GPU, XLA
 (CUDA graphs) take matrix products but not convolutions, so a step with many small 1x1
 convolutions (the EfficientNet's, on one background image a step) makes fewer separate launches,
 and vmapped over seeds the product is one batched product rather than a convolution per seed.
+On a GPU this mode needs ``XLA_FLAGS=--xla_gpu_enable_triton_gemm=false``: with XLA's Triton GEMM
+fusion on, jax 0.11.2's XLA aborts while compiling the Wavelet Policy's train step on an H100 (a failed
+check in its tiling propagation, ``bench/results/train_throughput_h100_pointwise_dot_triton_abort.txt``);
+with it off the step compiles and runs (``docs/benchmarks.md``, Training step).
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import warnings
 from typing import Any, Sequence
 
 import jax
@@ -51,6 +56,19 @@ def _env_mode(var: str, modes: tuple[str, ...]) -> str:
     if mode not in modes:
         raise ValueError(f"{var}={mode!r} is not supported; expected one of {modes}")
     return mode
+
+
+TRITON_GEMM_OFF = "--xla_gpu_enable_triton_gemm=false"
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_if_triton_gemm_on(backend: str | None = None) -> None:
+    """Warn once when the ``dot`` pointwise mode meets a GPU with XLA's Triton GEMM fusion on."""
+    if (backend or jax.default_backend()) == "gpu" and TRITON_GEMM_OFF not in os.environ.get("XLA_FLAGS", ""):
+        warnings.warn(
+            f"{POINTWISE_ENV_VAR}=dot on a GPU: set XLA_FLAGS={TRITON_GEMM_OFF} before JAX starts; with XLA's "
+            "Triton GEMM fusion on, jax 0.11.2's XLA aborts compiling the train step (docs/benchmarks.md)",
+            RuntimeWarning, stacklevel=3)
 
 
 def seed_conv_mode() -> str:
@@ -101,6 +119,7 @@ def conv_general_dilated(
     if feature_group_count != 1 or batch_group_count != 1:
         return lax.conv_general_dilated(lhs, rhs, **kwargs)
     if pointwise_mode() == "dot":
+        _warn_if_triton_gemm_on()
         dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
         if _is_pointwise(rhs, dn, kwargs):
             return _pointwise_dot(lhs, rhs, dn, kwargs)
