@@ -62,9 +62,9 @@ TRITON_GEMM_OFF = "--xla_gpu_enable_triton_gemm=false"
 
 
 @functools.lru_cache(maxsize=None)
-def _warn_if_triton_gemm_on(backend: str | None = None) -> None:
+def _warn_if_triton_gemm_on(backend: str) -> None:
     """Warn once when the ``dot`` pointwise mode meets a GPU with XLA's Triton GEMM fusion on."""
-    if (backend or jax.default_backend()) == "gpu" and TRITON_GEMM_OFF not in os.environ.get("XLA_FLAGS", ""):
+    if backend == "gpu" and TRITON_GEMM_OFF not in os.environ.get("XLA_FLAGS", ""):
         warnings.warn(
             f"{POINTWISE_ENV_VAR}=dot on a GPU: set XLA_FLAGS={TRITON_GEMM_OFF} before JAX starts; with XLA's "
             "Triton GEMM fusion on, jax 0.11.2's XLA aborts compiling the train step (docs/benchmarks.md)",
@@ -119,7 +119,7 @@ def conv_general_dilated(
     if feature_group_count != 1 or batch_group_count != 1:
         return lax.conv_general_dilated(lhs, rhs, **kwargs)
     if pointwise_mode() == "dot":
-        _warn_if_triton_gemm_on()
+        _warn_if_triton_gemm_on(jax.default_backend())
         dn = lax.conv_dimension_numbers(lhs.shape, rhs.shape, kwargs["dimension_numbers"])
         if _is_pointwise(rhs, dn, kwargs):
             return _pointwise_dot(lhs, rhs, dn, kwargs)
