@@ -13,7 +13,8 @@ Both choices give the same ``params`` tree (a norm layer has ``scale`` and ``bia
 parameter count does not depend on the norm.
 
 Parameters are always float32; ``dtype`` is the compute dtype (e.g. ``jnp.bfloat16`` on GPU). Norm
-statistics are reduced in float32 by Flax whatever the compute dtype.
+statistics are reduced in float32 whatever the compute dtype. GroupNorm runs in the form
+``wavelet_jax.models.trunk_ops`` selects (``WAVELET_JAX_GROUPNORM``; the same function and parameters either way).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numpy as np
 import optax
 from flax import traverse_util
 
-from wavelet_jax.models import seed_conv
+from wavelet_jax.models import seed_conv, trunk_ops
 
 NORM_KINDS = ("group", "frozen_bn")
 DEPTHWISE_IMPLS = ("conv", "shift")
@@ -100,6 +101,8 @@ def group_count(channels: int, max_groups: int = 32) -> int:
 def make_norm(norm: str, channels: int, dtype: Any, name: str) -> nn.Module:
     """A norm layer over the last axis of an NHWC tensor with ``channels`` channels."""
     if norm == "group":
+        if trunk_ops.groupnorm_mode() == "sums":
+            return trunk_ops.GroupNorm(num_groups=group_count(channels), epsilon=NORM_EPS, dtype=dtype, name=name)
         return nn.GroupNorm(
             num_groups=group_count(channels), epsilon=NORM_EPS, dtype=dtype, param_dtype=jnp.float32, name=name
         )

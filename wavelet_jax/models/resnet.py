@@ -25,6 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wavelet_jax.models import trunk_ops
 from wavelet_jax.models.common import (
     check_image_input,
     check_norm,
@@ -119,8 +120,7 @@ class ResNet18(nn.Module):
             x = make_conv(self.width, 7, 2, 3, self.dtype, "conv1")(x)
         x = make_norm(self.norm, self.width, self.dtype, "norm1")(x)
         x = nn.relu(x)
-        # PyTorch pads max-pooling with -inf; Flax's max_pool pads with its -inf init value too.
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = trunk_ops.trunk_max_pool(x)  # 3x3/2, padding 1 of -inf, as PyTorch's
         for stage, blocks in enumerate(STAGE_BLOCKS):
             features = self.width * 2**stage
             for block in range(blocks):

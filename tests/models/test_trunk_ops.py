@@ -1,0 +1,99 @@
+"""wavelet_jax.models.trunk_ops: the GroupNorm and max-pool forms compute Flax's functions."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wavelet_jax.models import trunk_ops
+from wavelet_jax.models.resnet import ResNet18
+
+
+def _flax_pool(x):
+    return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+
+
+@pytest.mark.parametrize("shape", [(2, 9, 11, 3), (2, 10, 12, 3), (1, 7, 4, 2), (1, 2, 2, 1)])
+@pytest.mark.parametrize("ties", [False, True])
+def test_max_pool_matches_flax_with_ties_and_odd_sizes(shape, ties):
+    """Exact forward; the gradient goes to the same element of each window (the first maximum),
+    so it agrees with XLA's select-and-scatter to the rounding of adding a few cotangents."""
+    x = jax.random.normal(jax.random.key(0), shape)
+    if ties:  # coarse values: many windows hold their maximum twice, as ReLU's zeros do
+        x = jnp.maximum(jnp.round(x), 0.0)
+    want, want_vjp = jax.vjp(_flax_pool, x)
+    got, got_vjp = jax.vjp(trunk_ops.max_pool_3x3s2, x)
+    np.testing.assert_array_equal(got, want)
+    assert got.shape == (shape[0], -(-shape[1] // 2), -(-shape[2] // 2), shape[3])
+    ct = jax.random.normal(jax.random.key(1), want.shape)
+    np.testing.assert_allclose(got_vjp(ct)[0], want_vjp(ct)[0], rtol=1e-6, atol=1e-6)
+    if ties:  # the tie rule itself: a cotangent of ones counts how many windows picked each input
+        np.testing.assert_array_equal(got_vjp(jnp.ones_like(ct))[0], want_vjp(jnp.ones_like(ct))[0])
+
+
+def test_max_pool_vmapped_and_in_bfloat16():
+    x = jax.random.normal(jax.random.key(2), (3, 2, 9, 8, 4)).astype(jnp.bfloat16)
+    ct = jax.random.normal(jax.random.key(3), (3, 2, 5, 4, 4)).astype(jnp.bfloat16)
+
+    def grads(pool):
+        return jax.jit(jax.vmap(lambda a, c: jax.vjp(pool, a)[1](c)[0]))(x, ct)
+
+    got, want = grads(trunk_ops.max_pool_3x3s2), grads(_flax_pool)
+    assert got.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32), rtol=1e-2, atol=1e-2)
+    with pytest.raises(ValueError, match=r"expected \[B, H, W, C\], got shape \(9, 8, 4\)"):
+        trunk_ops.max_pool_3x3s2(x[0, 0])
+
+
+@pytest.mark.parametrize("shape, groups", [((2, 9, 11, 8), 4), ((3, 6, 6, 64), 32), ((2, 5, 5, 6), 3), ((2, 7, 12), 4)])
+def test_group_norm_matches_flax_values_and_gradients(shape, groups):
+    x = 3.0 * jax.random.normal(jax.random.key(0), shape) + 1.5
+    scale = jax.random.normal(jax.random.key(1), shape[-1:])
+    bias = jax.random.normal(jax.random.key(2), shape[-1:])
+    layer = nn.GroupNorm(num_groups=groups, epsilon=1e-5)
+
+    def flax_form(x, s, b):
+        return layer.apply({"params": {"scale": s, "bias": b}}, x)
+
+    def sums_form(x, s, b):
+        return trunk_ops.group_norm(x, s, b, groups, 1e-5, jnp.float32)
+
+    want, want_vjp = jax.vjp(flax_form, x, scale, bias)
+    got, got_vjp = jax.vjp(sums_form, x, scale, bias)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    ct = jax.random.normal(jax.random.key(3), shape)
+    for g, w in zip(got_vjp(ct), want_vjp(ct)):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="5 groups do not divide"):
+        trunk_ops.group_norm(x, scale, bias, 5, 1e-5, jnp.float32)
+
+
+def test_resnet_forms_share_parameters_and_agree(monkeypatch):
+    """The env vars switch the form only: the same parameter tree, the same outputs and gradients
+    (to float32 rounding), and an unknown form is a clear error."""
+    x = jax.random.normal(jax.random.key(4), (2, 33, 40, 3))
+    model = ResNet18(width=8)
+
+    def run(norm_form, pool_form):
+        monkeypatch.setenv(trunk_ops.GROUPNORM_ENV_VAR, norm_form)
+        monkeypatch.setenv(trunk_ops.MAXPOOL_ENV_VAR, pool_form)
+        variables = model.init(jax.random.key(5), x)
+        loss = lambda p: jnp.sum(jnp.sin(model.apply({"params": p}, x)))  # noqa: E731
+        return variables, jax.value_and_grad(loss)(variables["params"])
+
+    base_vars, (base_loss, base_grads) = run("flax", "window")
+    vars_, (loss, grads) = run("sums", "slices")
+    assert jax.tree.structure(vars_) == jax.tree.structure(base_vars)
+    for a, b in zip(jax.tree.leaves(vars_), jax.tree.leaves(base_vars)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(loss, base_loss, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(base_grads)):  # float32 rounding, to scale
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(np.max(np.abs(b))))
+    monkeypatch.setenv(trunk_ops.MAXPOOL_ENV_VAR, "avg")
+    with pytest.raises(ValueError, match="WAVELET_JAX_MAXPOOL='avg' is not supported"):
+        model.init(jax.random.key(5), x)
+    monkeypatch.setenv(trunk_ops.MAXPOOL_ENV_VAR, "window")
+    monkeypatch.setenv(trunk_ops.GROUPNORM_ENV_VAR, "fast")
+    with pytest.raises(ValueError, match="WAVELET_JAX_GROUPNORM='fast' is not supported"):
+        model.init(jax.random.key(5), x)

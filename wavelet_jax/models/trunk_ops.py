@@ -1,0 +1,200 @@
+"""Two forms of the CNN trunks' memory-bound layers: GroupNorm and ResNet18's 3x3/2 max-pool.
+
+At the paper's 480x640 the trunk's norms, activations and pooling read and write every
+full-resolution feature map several times a step, forward and backward; on a GPU those passes and
+the gaps between kernels, not the convolutions' arithmetic, take most of the training step
+(``docs/benchmarks.md``, Training step). Each layer here has two forms that compute the same
+function with the same parameters, so checkpoints and imported weights do not depend on the choice:
+
+``WAVELET_JAX_GROUPNORM`` (read when a step is traced):
+
+* ``sums`` (default): ``group_norm`` below. Per-channel sums of ``x`` and ``x**2`` over the pixels
+  (a reduction whose kept axis, the channels, is the contiguous one), then the tiny ``[B, C]`` sums
+  added up per group. Its gradient has the same shape: per-channel sums over the pixels and one
+  element-wise pass.
+* ``flax``: ``flax.linen.GroupNorm``, whose statistics reduce the ``[B, H, W, G, C/G]`` view over
+  ``H, W`` and ``C/G`` at once, a reduction whose kept axes (``B`` and ``G``) interleave with the
+  reduced ones.
+
+Both use Flax's arithmetic (float32 statistics, ``var = E[x^2] - E[x]^2`` clipped at 0); only the
+order of the sums differs, so the outputs agree to float32 rounding.
+
+``WAVELET_JAX_MAXPOOL`` (read when a step is traced):
+
+* ``slices`` (default): ``max_pool_3x3s2`` below: the maximum over the nine strided slices of the
+  padded input, which also records which of the nine won (the first maximum in row-major window
+  order, the element XLA's select-and-scatter picks), and a gradient that sends each output's
+  cotangent back to that element through nine interior-padded copies. The forward is exact; the
+  gradient equals XLA's up to the order in which an input that wins several windows adds their
+  cotangents.
+* ``window``: ``flax.linen.max_pool`` (XLA's reduce-window; its gradient is XLA's
+  select-and-scatter, one of the step's heaviest kernels on a GPU at 480x640).
+
+On one H100 the defaults took the Wavelet Policy's one-seed training step (480x640, batch 32,
+bfloat16) from 30.75 to 29.31 ms (``docs/benchmarks.md``, Training step, run 8). Setting
+``WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window`` gives the earlier program back (the
+numbers of runs made before these forms existed).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = [
+    "GROUPNORM_ENV_VAR",
+    "GROUPNORM_MODES",
+    "MAXPOOL_ENV_VAR",
+    "MAXPOOL_MODES",
+    "GroupNorm",
+    "group_norm",
+    "groupnorm_mode",
+    "max_pool_3x3s2",
+    "maxpool_mode",
+    "trunk_max_pool",
+]
+
+GROUPNORM_MODES = ("sums", "flax")  # the first is the default
+GROUPNORM_ENV_VAR = "WAVELET_JAX_GROUPNORM"
+MAXPOOL_MODES = ("slices", "window")  # the first is the default
+MAXPOOL_ENV_VAR = "WAVELET_JAX_MAXPOOL"
+
+
+def _env_mode(var: str, modes: tuple[str, ...]) -> str:
+    mode = os.environ.get(var, modes[0])
+    if mode not in modes:
+        raise ValueError(f"{var}={mode!r} is not supported; expected one of {modes}")
+    return mode
+
+
+def groupnorm_mode() -> str:
+    """How GroupNorm runs: ``$WAVELET_JAX_GROUPNORM``, default ``sums``."""
+    return _env_mode(GROUPNORM_ENV_VAR, GROUPNORM_MODES)
+
+
+def maxpool_mode() -> str:
+    """How ResNet18's max-pool runs: ``$WAVELET_JAX_MAXPOOL``, default ``slices``."""
+    return _env_mode(MAXPOOL_ENV_VAR, MAXPOOL_MODES)
+
+
+def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float, dtype: Any) -> jax.Array:
+    """GroupNorm of ``x [B, ..., C]`` over all axes but the batch, ``groups`` groups of channels.
+
+    Flax's arithmetic (float32 statistics, ``var = E[x^2] - E[x]^2`` clipped at 0,
+    ``(x - mean) * rsqrt(var + eps) * scale + bias``, the result cast to ``dtype``), with the
+    statistics summed per channel over the pixels first and per group second.
+    """
+    b, c = x.shape[0], x.shape[-1]
+    if c % groups:
+        raise ValueError(f"group_norm: {groups} groups do not divide {c} channels")
+    size = c // groups
+    pixel_axes = tuple(range(1, x.ndim - 1))
+    xf = x.astype(jnp.float32)
+    count = math.prod(x.shape[1:-1]) * size
+    s1 = jnp.sum(xf, axis=pixel_axes).reshape(b, groups, size).sum(-1)
+    s2 = jnp.sum(xf * xf, axis=pixel_axes).reshape(b, groups, size).sum(-1)
+    mean = s1 / count
+    var = jnp.maximum(0.0, s2 / count - mean * mean)
+    mul = jnp.repeat(lax.rsqrt(var + eps), size, axis=-1) * scale.astype(jnp.float32)
+    shape = (b,) + (1,) * len(pixel_axes) + (c,)
+    y = (xf - jnp.repeat(mean, size, axis=-1).reshape(shape)) * mul.reshape(shape) + bias.astype(jnp.float32)
+    return y.astype(dtype)
+
+
+class GroupNorm(nn.Module):
+    """``group_norm`` as a layer with ``flax.linen.GroupNorm``'s parameters (``scale``, ``bias`` ``[C]``,
+    initialised to ones and zeros), so a parameter tree fits either form."""
+
+    num_groups: int
+    epsilon: float
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        channels = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (channels,), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros, (channels,), self.param_dtype)
+        return group_norm(x, scale, bias, self.num_groups, self.epsilon, self.dtype)
+
+
+def _pool_geometry(h: int, w: int) -> tuple[int, int]:
+    return (h - 1) // 2 + 1, (w - 1) // 2 + 1  # ceil(n / 2): window 3, stride 2, pad 1
+
+
+def _pool_taps(x: jax.Array):
+    """The nine strided slices of the -inf padded input, in row-major window order."""
+    b, h, w, c = x.shape
+    ho, wo = _pool_geometry(h, w)
+    low = jnp.array(-jnp.inf, x.dtype)
+    xp = lax.pad(x, low, ((0, 0, 0), (1, 1, 0), (1, 1, 0), (0, 0, 0)))
+    return [
+        lax.slice(xp, (0, i, j, 0), (b, i + 2 * (ho - 1) + 1, j + 2 * (wo - 1) + 1, c), (1, 2, 2, 1))
+        for i in range(3) for j in range(3)
+    ]
+
+
+def _pool_forward(x):
+    taps = _pool_taps(x)
+    best, arg = taps[0], jnp.zeros(taps[0].shape, jnp.int8)
+    for k, tap in enumerate(taps[1:], start=1):
+        better = tap > best  # strict: a tie keeps the earlier tap, as XLA's select-and-scatter does
+        best = jnp.where(better, tap, best)
+        arg = jnp.where(better, jnp.int8(k), arg)
+    return best, arg
+
+
+def max_pool_3x3s2(x: jax.Array) -> jax.Array:
+    """ResNet's max-pool (window 3, stride 2, padding 1 of -inf) of ``x [B, H, W, C]``.
+
+    ``-> [B, ceil(H/2), ceil(W/2), C]``, equal to ``flax.linen.max_pool(x, (3, 3), (2, 2),
+    ((1, 1), (1, 1)))``; the gradient goes to the first maximum of each window (module docstring).
+    """
+    if x.ndim != 4:
+        raise ValueError(f"max_pool_3x3s2: expected [B, H, W, C], got shape {tuple(x.shape)}")
+    return _max_pool_for(x.shape[1], x.shape[2])(x)
+
+
+@functools.lru_cache(maxsize=None)
+def _max_pool_for(h: int, w: int):
+    """The custom-gradient pool of ``h x w`` maps (the input size fixes the gradient's padding)."""
+    ho, wo = _pool_geometry(h, w)
+
+    @jax.custom_vjp
+    def pool(x):
+        return _pool_forward(x)[0]
+
+    def pool_fwd(x):
+        out, arg = _pool_forward(x)
+        return out, arg
+
+    def pool_bwd(arg, ct):
+        zero = jnp.zeros((), ct.dtype)
+        total = None
+        for k in range(9):
+            i, j = divmod(k, 3)
+            picked = jnp.where(arg == k, ct, zero)
+            # Output (r, s) of tap (i, j) read input pixel (i - 1 + 2r, j - 1 + 2s): pad the picked
+            # cotangents back onto the input grid (stride 2 = one interior zero between them).
+            back = lax.pad(picked, zero, ((0, 0, 0), (i - 1, h - i - 2 * ho + 2, 1),
+                                          (j - 1, w - j - 2 * wo + 2, 1), (0, 0, 0)))
+            total = back if total is None else total + back
+        return (total,)
+
+    pool.defvjp(pool_fwd, pool_bwd)
+    return pool
+
+
+def trunk_max_pool(x: jax.Array) -> jax.Array:
+    """ResNet18's 3x3/2 max-pool (padding 1) in the form ``$WAVELET_JAX_MAXPOOL`` selects."""
+    if maxpool_mode() == "slices":
+        return max_pool_3x3s2(x)
+    # PyTorch pads max-pooling with -inf; Flax's max_pool pads with its -inf init value too.
+    return nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
