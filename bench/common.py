@@ -54,6 +54,36 @@ def machine() -> dict:
 
 
 TIMING_LOCK_ENV = "BENCH_TIMING_LOCK"
+# With BENCH_READY_DIR=DIR and BENCH_READY_COUNT=N, a process's first timing turn waits (up to
+# BENCH_READY_TIMEOUT seconds, default 300) until N processes have reached theirs, so that no row is
+# timed while another process still compiles (XLA autotunes a GPU program's kernels on the GPU).
+READY_DIR_ENV, READY_COUNT_ENV, READY_TIMEOUT_ENV = "BENCH_READY_DIR", "BENCH_READY_COUNT", "BENCH_READY_TIMEOUT"
+_ready_said = False
+
+
+def _wait_until_all_ready() -> float:
+    """The start barrier above (once per process); returns the seconds waited."""
+    global _ready_said
+    where = os.environ.get(READY_DIR_ENV)
+    if not where or _ready_said:
+        return 0.0
+    _ready_said = True
+    try:
+        count = int(os.environ.get(READY_COUNT_ENV, "1"))
+        timeout = float(os.environ.get(READY_TIMEOUT_ENV, "300"))
+    except ValueError as e:
+        raise SystemExit(f"{READY_COUNT_ENV} / {READY_TIMEOUT_ENV}: not a number ({e})") from e
+    folder = Path(where)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"ready.{os.getpid()}").touch()
+    t0 = time.perf_counter()
+    while len(list(folder.glob("ready.*"))) < count and time.perf_counter() - t0 < timeout:
+        time.sleep(0.5)
+    waited = time.perf_counter() - t0
+    n = len(list(folder.glob("ready.*")))
+    if n < count:
+        print(f"start barrier: {n} of {count} processes ready after {waited:.0f} s; timing anyway", flush=True)
+    return waited
 
 
 @contextlib.contextmanager
@@ -61,9 +91,10 @@ def timing_turn(what: str = ""):
     """Hold the machine's timing turn while timing: with ``BENCH_TIMING_LOCK=FILE`` set, an exclusive
     ``flock`` on FILE, so benchmark processes that share one accelerator compile side by side but time
     one at a time (their compiles still overlap the others' timing: compare rows measured this way with
-    that in mind). Yields a dict whose ``wait_s`` says how long the turn took to come; without the
-    variable it does nothing (``wait_s`` 0)."""
-    info = {"wait_s": 0.0}
+    that in mind, or hold the first timing back until all have compiled with ``BENCH_READY_DIR``).
+    Yields a dict whose ``wait_s`` says how long the turn took to come; without the variable it does
+    nothing (``wait_s`` 0)."""
+    info = {"wait_s": 0.0, "ready_wait_s": _wait_until_all_ready()}
     path = os.environ.get(TIMING_LOCK_ENV)
     if not path:
         yield info

@@ -30,7 +30,11 @@
 #        without XLA's command buffers (their trace names every fusion). The matrix-product rows run
 #        with XLA's Triton GEMM fusion off (--xla_gpu_enable_triton_gemm=false; with it on, jax 0.11.2's
 #        XLA aborts compiling them on an H100, docs/benchmarks.md); conv_nt is the default step with it
-#        off too, to compare with. TRAIN_VARIANTS: a comma list of the names below (default all of them).
+#        off too, to compare with; earlier_forms runs GroupNorm and the max-pool in their earlier forms
+#        (WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window; wavelet_jax/models/trunk_ops.py), s2d the
+#        default step with conv1 as space to depth. The rows compile side by side and wait for each other
+#        (BENCH_READY_DIR) before timing, so none is timed while another still autotunes on the GPU.
+#        TRAIN_VARIANTS: a comma list of the names below (default all of them).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
 # command stopped at its time limit still returns what finished). LIMIT: seconds per process (1500).
 # For a quick check of the script itself (on a CPU, say): SIM_TASK, SIM_BATCH (1024), SIM_BATCHES
@@ -85,17 +89,22 @@ sim_variants() {  # the simulation variants: the one list of their names and set
   sim fixed_unrolled_cmdbuf_ls3 unrolled fixed "$CB" "$SIM_BATCH" ls_iterations=3
   sim warp "" while "" "$SIM_BATCHES" "" warp  # MJX's Warp physics (needs warp-lang; envs/warp_impl.py)
 }
-train_variant() {  # name pointwise-mode model-variant xla-flags: a one-seed train row (phase variants)
+train_variant() {  # name pointwise-mode model-variant xla-flags [groupnorm/maxpool]: a one-seed train row (phase variants)
   [ -n "${REGISTER:-}" ] && { TRAIN_NAMES+=" $1"; return 0; }
-  case ",${TRAIN_VARIANTS:-$1}," in *",$1,"*) ;; *) return 0 ;; esac
-  local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_POINTWISE="$2")
+  selected "$1" || return 0
+  [ -n "${COUNT:-}" ] && { SELECTED=$((SELECTED + 1)); return 0; }
+  local forms=${5:-sums/slices}
+  local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_POINTWISE="$2" WAVELET_JAX_GROUPNORM="${forms%/*}" WAVELET_JAX_MAXPOOL="${forms#*/}")
   flags=${flags# }
   [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")
   job "variant_$1" env "${vars[@]}" $(train "variant_$1" --dtypes= --seeds 1 --profile 3 ${3:+--variant $3})
 }
 NT="--xla_gpu_enable_triton_gemm=false"  # the dot rows need it: XLA's Triton GEMM fusion aborts on them
+selected() { case ",${TRAIN_VARIANTS:-$1}," in *",$1,"*) return 0 ;; *) return 1 ;; esac; }  # TRAIN_VARIANTS: only these
 train_variants() {  # the training-step variants: the one list of their names and settings
   train_variant conv conv "" ""
+  train_variant earlier_forms conv "" "" flax/window  # GroupNorm and max-pool as before wavelet_jax/models/trunk_ops.py
+  train_variant s2d conv model.stem=space_to_depth ""
   train_variant conv_nt conv "" "$NT"
   train_variant dot dot "" "$NT"
   train_variant dot_s2d dot model.stem=space_to_depth "$NT"
@@ -149,9 +158,12 @@ for phase in "${phases[@]}"; do
         job train_seeds1_xla_flags env XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$TRAIN_XLA_FLAGS" $(train seeds1_xla_flags --seeds 1)
       fi
       wait "${PIDS[@]}"; PIDS=() ;;
-    variants)
+    variants)  # timed one at a time only once every row has compiled (bench/common.py's start barrier)
+      SELECTED=0; COUNT=1 train_variants
+      export BENCH_READY_DIR="$R/ready_variants" BENCH_READY_COUNT=$SELECTED BENCH_READY_TIMEOUT=$((LIMIT / 2))
       train_variants
-      wait "${PIDS[@]}"; PIDS=() ;;
+      wait "${PIDS[@]}"; PIDS=()
+      unset BENCH_READY_DIR BENCH_READY_COUNT BENCH_READY_TIMEOUT ;;
   esac
   echo "phase $phase done at $((SECONDS - T0))s" >>"$R/progress"
 done

@@ -285,7 +285,7 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
 
 
 def profile_calls(fn, calls: int = 3, *, hlo_text: str | None = None, keep_dir: str | Path | None = None,
-                  top: int = 25) -> dict:
+                  top: int = 25, scope_depth: int = 3) -> dict:
     """Trace ``calls`` calls of ``fn()`` (which must block until its result is ready; call it once
     before, so compilation stays out) and summarise them per call. The raw trace is kept under
     ``keep_dir`` if given, else deleted. A profiler that cannot start (no CUPTI, say) gives
@@ -300,7 +300,7 @@ def profile_calls(fn, calls: int = 3, *, hlo_text: str | None = None, keep_dir: 
             for _ in range(calls):
                 fn()
             wall = time.perf_counter() - t0
-        summary = summarize(out_dir, hlo_text, wall_s=wall, calls=calls, top=top)
+        summary = summarize(out_dir, hlo_text, wall_s=wall, calls=calls, top=top, scope_depth=scope_depth)
         if keep_dir:
             summary["trace_dir"] = str(out_dir)
         return summary

@@ -93,8 +93,13 @@ def main(argv=None) -> int:
                    help="after timing each row, trace N more steps with the JAX profiler and store where their "
                         "time goes (per kind of XLA op, per model scope, heaviest ops; bench/profile_trace.py)")
     p.add_argument("--profile-dir", help="keep the raw traces of --profile here (default: deleted)")
+    p.add_argument("--profile-top", type=int, default=25, help="heaviest ops and scopes --profile lists (default 25)")
+    p.add_argument("--profile-scope-depth", type=int, default=3,
+                   help="module-path components a --profile scope keeps (default 3; 6 or so names single layers)")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
+    if args.profile_top < 1 or args.profile_scope_depth < 1:
+        p.error(f"--profile-top and --profile-scope-depth must be positive, got {args.profile_top} and {args.profile_scope_depth}")
     if args.profile < 0:
         p.error(f"--profile must be a number of steps >= 0, got {args.profile}")
     if args.profile_dir and not args.profile:
@@ -106,6 +111,7 @@ def main(argv=None) -> int:
     from tqdm.auto import tqdm
 
     from configs import common
+    from wavelet_jax.models import trunk_ops
     from wavelet_jax.models.seed_conv import pointwise_mode, seed_conv_mode
     from wavelet_jax.train.sharding import make_layout, over_seeds
 
@@ -156,11 +162,12 @@ def main(argv=None) -> int:
             t = time_fn(run, warmup=2, repeats=args.repeats)
             if args.profile:
                 keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
-                profile = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep)
+                profile = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep,
+                                        top=args.profile_top, scope_depth=args.profile_scope_depth)
         flops = count(lowered, num_seeds)
         row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
                    flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
-                   timing_turn_wait_s=turn["wait_s"], memory=memory_use(step), **conv_counts(lowered))
+                   timing_turn_wait_s=turn["wait_s"], ready_wait_s=turn["ready_wait_s"], memory=memory_use(step), **conv_counts(lowered))
         if profile is not None:
             row["profile"] = profile
             tqdm.write(format_summary(profile))
@@ -169,6 +176,7 @@ def main(argv=None) -> int:
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
               "tiny_model": args.tiny, "variant": args.variant, "seed_axis": args.seed_axis,
               "seed_conv": seed_conv_mode(), "pointwise": pointwise_mode(),
+              "groupnorm": trunk_ops.groupnorm_mode(), "maxpool": trunk_ops.maxpool_mode(),
               "backgrounds": args.backgrounds, "count_only": args.count_only, "dtypes": {}, "seeds": {}}
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
     done = {}

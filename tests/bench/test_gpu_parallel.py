@@ -73,11 +73,13 @@ def test_variants_phase_runs_the_matrix_product_rows_without_triton_gemm(tmp_pat
         "#!/usr/bin/env bash\n"
         'name=$(basename "${@: -1}" .json)\n'
         'printf "%s\\n" "XLA_FLAGS=${XLA_FLAGS-<unset>}" "POINTWISE=${WAVELET_JAX_POINTWISE-<unset>}" "$*"'
+        ' "FORMS=${WAVELET_JAX_GROUPNORM-<unset>}/${WAVELET_JAX_MAXPOOL-<unset>}"'
+        ' "READY=${BENCH_READY_COUNT-<unset>}"'
         ' > "$ROWS/$name.txt"\n')
     (shim / "python").chmod(0o755)
     rows = tmp_path / "rows"
     rows.mkdir()
-    env = dict(os.environ, OUT=str(tmp_path / "out"), ROWS=str(rows), TRAIN_VARIANTS="conv,dot_s2d,dot_s2d_no_cmdbuf",
+    env = dict(os.environ, OUT=str(tmp_path / "out"), ROWS=str(rows), TRAIN_VARIANTS="conv,earlier_forms,dot_s2d,dot_s2d_no_cmdbuf",
                PATH=str(shim) + os.pathsep + os.environ.get("PATH", ""))
     for k in ("XLA_FLAGS", "BENCH_TIMING_LOCK"):
         env.pop(k, None)
@@ -86,7 +88,9 @@ def test_variants_phase_runs_the_matrix_product_rows_without_triton_gemm(tmp_pat
     assert r.returncode == 0, (r.stdout, r.stderr)
     got = {p.stem.removeprefix("train_throughput_gpu_parallel_variant_"): p.read_text().splitlines()
            for p in rows.glob("*.txt")}
-    assert sorted(got) == ["conv", "dot_s2d", "dot_s2d_no_cmdbuf"]
+    assert sorted(got) == ["conv", "dot_s2d", "dot_s2d_no_cmdbuf", "earlier_forms"]
+    assert all(lines[4] == "READY=4" for lines in got.values())  # each row waits for the 4 chosen
+    assert got["conv"][3] == "FORMS=sums/slices" and got["earlier_forms"][3] == "FORMS=flax/window"
     assert got["conv"][:2] == ["XLA_FLAGS=<unset>", "POINTWISE=conv"]  # the default step: XLA's own flags
     assert got["dot_s2d"][:2] == ["XLA_FLAGS=--xla_gpu_enable_triton_gemm=false", "POINTWISE=dot"]
     assert got["dot_s2d_no_cmdbuf"][0] == ("XLA_FLAGS=--xla_gpu_enable_triton_gemm=false "

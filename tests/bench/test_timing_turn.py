@@ -46,3 +46,25 @@ def test_timing_turn_names_a_lock_file_it_cannot_open(tmp_path, monkeypatch):
         with timing_turn():
             ran.append("body")
     assert ran == []  # stopped before the timed body: nothing was timed unlocked
+
+
+def test_start_barrier_waits_for_the_others_once(tmp_path, monkeypatch, capsys):
+    from bench import common
+
+    ready = tmp_path / "ready"
+    monkeypatch.setattr(common, "_ready_said", False)
+    monkeypatch.setenv(common.READY_DIR_ENV, str(ready))
+    monkeypatch.setenv(common.READY_COUNT_ENV, "2")
+    monkeypatch.setenv(common.READY_TIMEOUT_ENV, "0.6")
+    with timing_turn() as turn:  # the other process never comes: timed anyway after the timeout
+        pass
+    assert turn["ready_wait_s"] >= 0.5
+    assert "1 of 2 processes ready" in capsys.readouterr().out
+    with timing_turn() as again:  # once per process
+        pass
+    assert again["ready_wait_s"] == 0.0
+    monkeypatch.setattr(common, "_ready_said", False)
+    (ready / "ready.99999").touch()  # the other one is there now: no wait
+    with timing_turn() as third:
+        pass
+    assert third["ready_wait_s"] < 0.5

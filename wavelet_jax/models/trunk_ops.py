@@ -31,7 +31,7 @@ order of the sums differs, so the outputs agree to float32 rounding.
   select-and-scatter, one of the step's heaviest kernels on a GPU at 480x640).
 
 On one H100 the defaults took the Wavelet Policy's one-seed training step (480x640, batch 32,
-bfloat16) from 30.75 to 29.31 ms (``docs/benchmarks.md``, Training step, run 8). Setting
+bfloat16) from 30.75 to 29.31 ms (``docs/benchmarks.md``, Training step, run 9). Setting
 ``WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window`` gives the earlier program back (the
 numbers of runs made before these forms existed).
 """
