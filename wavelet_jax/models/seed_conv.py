@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["POINTWISE_MODES", "SEED_CONV_MODES", "conv_general_dilated", "pointwise_mode", "seed_conv_mode"]
+__all__ = ["POINTWISE_MODES", "SEED_CONV_MODES", "conv_general_dilated", "env_mode", "pointwise_mode", "seed_conv_mode"]
 
 SEED_CONV_MODES = ("loop", "grouped")  # the first is the default
 ENV_VAR = "WAVELET_JAX_SEED_CONV"
@@ -50,7 +50,7 @@ POINTWISE_MODES = ("conv", "dot")  # the first is the default
 POINTWISE_ENV_VAR = "WAVELET_JAX_POINTWISE"
 
 
-def _env_mode(var: str, modes: tuple[str, ...]) -> str:
+def env_mode(var: str, modes: tuple[str, ...]) -> str:
     """``$var``, one of ``modes`` (the first is the default); anything else is a clear error."""
     mode = os.environ.get(var, modes[0])
     if mode not in modes:
@@ -73,12 +73,12 @@ def _warn_if_triton_gemm_on(backend: str) -> None:
 
 def seed_conv_mode() -> str:
     """The batching of kernel-vmapped convolutions: ``$WAVELET_JAX_SEED_CONV``, default ``loop``."""
-    return _env_mode(ENV_VAR, SEED_CONV_MODES)
+    return env_mode(ENV_VAR, SEED_CONV_MODES)
 
 
 def pointwise_mode() -> str:
     """How 1x1 convolutions run: ``$WAVELET_JAX_POINTWISE``, default ``conv`` (see ``_pointwise_dot``)."""
-    return _env_mode(POINTWISE_ENV_VAR, POINTWISE_MODES)
+    return env_mode(POINTWISE_ENV_VAR, POINTWISE_MODES)
 
 
 def _static(value: Any) -> Any:

@@ -40,13 +40,14 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+from wavelet_jax.models.seed_conv import env_mode
 
 __all__ = [
     "GROUPNORM_ENV_VAR",
@@ -67,21 +68,14 @@ MAXPOOL_MODES = ("slices", "window")  # the first is the default
 MAXPOOL_ENV_VAR = "WAVELET_JAX_MAXPOOL"
 
 
-def _env_mode(var: str, modes: tuple[str, ...]) -> str:
-    mode = os.environ.get(var, modes[0])
-    if mode not in modes:
-        raise ValueError(f"{var}={mode!r} is not supported; expected one of {modes}")
-    return mode
-
-
 def groupnorm_mode() -> str:
     """How GroupNorm runs: ``$WAVELET_JAX_GROUPNORM``, default ``sums``."""
-    return _env_mode(GROUPNORM_ENV_VAR, GROUPNORM_MODES)
+    return env_mode(GROUPNORM_ENV_VAR, GROUPNORM_MODES)
 
 
 def maxpool_mode() -> str:
     """How ResNet18's max-pool runs: ``$WAVELET_JAX_MAXPOOL``, default ``slices``."""
-    return _env_mode(MAXPOOL_ENV_VAR, MAXPOOL_MODES)
+    return env_mode(MAXPOOL_ENV_VAR, MAXPOOL_MODES)
 
 
 def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float, dtype: Any) -> jax.Array:
