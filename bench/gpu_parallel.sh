@@ -92,7 +92,6 @@ sim_variants() {  # the simulation variants: the one list of their names and set
 train_variant() {  # name pointwise-mode model-variant xla-flags [groupnorm/maxpool]: a one-seed train row (phase variants)
   [ -n "${REGISTER:-}" ] && { TRAIN_NAMES+=" $1"; return 0; }
   selected "$1" || return 0
-  [ -n "${COUNT:-}" ] && { SELECTED=$((SELECTED + 1)); return 0; }
   local forms=${5:-sums/slices}
   local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_POINTWISE="$2" WAVELET_JAX_GROUPNORM="${forms%/*}" WAVELET_JAX_MAXPOOL="${forms#*/}")
   flags=${flags# }
@@ -159,7 +158,7 @@ for phase in "${phases[@]}"; do
       fi
       wait "${PIDS[@]}"; PIDS=() ;;
     variants)  # timed one at a time only once every row has compiled (bench/common.py's start barrier)
-      SELECTED=0; COUNT=1 train_variants
+      SELECTED=0; for v in $TRAIN_NAMES; do selected "$v" && SELECTED=$((SELECTED + 1)); done
       export BENCH_READY_DIR="$R/ready_variants" BENCH_READY_COUNT=$SELECTED BENCH_READY_TIMEOUT=$((LIMIT / 2))
       train_variants
       wait "${PIDS[@]}"; PIDS=()

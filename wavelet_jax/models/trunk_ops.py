@@ -165,10 +165,6 @@ def _max_pool_for(h: int, w: int):
     def pool(x):
         return _pool_forward(x)[0]
 
-    def pool_fwd(x):
-        out, arg = _pool_forward(x)
-        return out, arg
-
     def pool_bwd(arg, ct):
         zero = jnp.zeros((), ct.dtype)
         total = None
@@ -182,7 +178,7 @@ def _max_pool_for(h: int, w: int):
             total = back if total is None else total + back
         return (total,)
 
-    pool.defvjp(pool_fwd, pool_bwd)
+    pool.defvjp(_pool_forward, pool_bwd)  # residual: the winning tap of each window
     return pool
 
 
