@@ -18,7 +18,11 @@ from __future__ import annotations
 
 import sys
 
-from absl import app, flags, logging
+from wavelet_jax.xla_flags import apply_default_flags
+
+apply_default_flags()  # before JAX starts a backend: XLA reads XLA_FLAGS once (wavelet_jax/xla_flags.py)
+
+from absl import app, flags, logging  # noqa: E402
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(

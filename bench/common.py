@@ -3,6 +3,7 @@ seed-stacked train-step set-up of the training benchmarks."""
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
@@ -86,6 +87,21 @@ def _wait_until_all_ready() -> float:
     return waited
 
 
+def _leave_barrier() -> None:
+    """At exit, a process that never reached its first timing (it failed while compiling, say)
+    still counts as ready, so that the others do not wait out the barrier's timeout for it."""
+    where = os.environ.get(READY_DIR_ENV)
+    if where and not _ready_said:
+        try:
+            Path(where).mkdir(parents=True, exist_ok=True)
+            (Path(where) / f"ready.{os.getpid()}.exited").touch()
+        except OSError:
+            pass
+
+
+atexit.register(_leave_barrier)
+
+
 @contextlib.contextmanager
 def timing_turn(what: str = ""):
     """Hold the machine's timing turn while timing: with ``BENCH_TIMING_LOCK=FILE`` set, an exclusive
@@ -163,7 +179,10 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int, backgrounds: in
     abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
     tx = make_optimizer(config, pdef.trainable(abstract))
     init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
-    states = [jax.device_get(init(jnp.int32(s))) for s in range(num_seeds)]
+    # Initialised on the host's CPU backend: the values are random either way, and on a GPU the
+    # init program's own compile (its convolutions autotuned at batch 1) would take minutes.
+    with jax.default_device(jax.devices("cpu")[0]):
+        states = [jax.device_get(init(jnp.int32(s))) for s in range(num_seeds)]
     state = jax.tree.map(lambda *xs: np.stack(xs), *states)
     rng = np.random.default_rng(0)
     z = zeros_batch(config, batch)

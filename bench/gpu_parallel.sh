@@ -32,7 +32,9 @@
 #        XLA aborts compiling them on an H100, docs/benchmarks.md); conv_nt is the default step with it
 #        off too, to compare with; earlier_forms runs GroupNorm and the max-pool in their earlier forms
 #        (WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window; wavelet_jax/models/trunk_ops.py), s2d the
-#        default step with conv1 as space to depth. The rows compile side by side and wait for each other
+#        default step with conv1 as space to depth; the *_graphs_without_convs rows leave the cuDNN
+#        convolutions outside XLA's command buffers (XLA's default; train_throughput.py otherwise adds
+#        --xla_gpu_enable_command_buffer=+CONVOLUTION, wavelet_jax/xla_flags.py). The rows compile side by side and wait for each other
 #        (BENCH_READY_DIR) before timing, so none is timed while another still autotunes on the GPU.
 #        TRAIN_VARIANTS: a comma list of the names below (default all of them).
 # Results land in $OUT/results (bundled into $OUT/gpu_parallel.tar.gz every 20 s and at the end, so a
@@ -110,7 +112,11 @@ train_variants() {  # the training-step variants: the one list of their names an
   train_variant dot_s2d_shift dot model.stem=space_to_depth,model.depthwise=shift "$NT"
   train_variant dot_s2d_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn "$NT"
   train_variant dot_s2d_no_cmdbuf dot model.stem=space_to_depth "$NT --xla_gpu_enable_command_buffer="
+  # XLA's own command buffers, without the +CONVOLUTION that train_throughput.py adds (wavelet_jax/xla_flags.py)
+  train_variant conv_graphs_without_convs conv "" "$NO_CONV_GRAPHS"
+  train_variant dot_s2d_graphs_without_convs dot model.stem=space_to_depth "$NT $NO_CONV_GRAPHS"
 }
+NO_CONV_GRAPHS="--xla_gpu_enable_command_buffer=-CONVOLUTION"
 SIM_NAMES=""; REGISTER=1 sim_variants
 TRAIN_NAMES=""; REGISTER=1 train_variants
 for v in ${SIM_VARIANTS//,/ }; do

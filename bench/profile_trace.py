@@ -249,6 +249,8 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
             intervals.append((e["ts"], e["ts"] + e["dur"]))
     busy_us = _union(intervals)
     op_us = sum(t for t, _ in by_op.values())
+    device_events = [e for evs in per_thread.values() for e in evs]
+    host_events = [e for e in spans if e["pid"] not in device_pids] if view != "host threads" else []
     scale = 1e-6 / (calls or 1)  # microseconds -> seconds (per call)
 
     def rows(groups: dict, label: str) -> list[dict]:
@@ -268,7 +270,7 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
         if len(top_ops) < top:
             top_ops.append({"op": op, "category": cat, "scope": scope, "s": us * scale,
                             "share": us / op_us if op_us else 0.0, "events": n})
-    return {
+    out = {
         "trace": str(path),
         "view": view,
         "threads": sorted(tname.get(k, str(k)) for k in per_thread),
@@ -282,12 +284,100 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
         "by_scope": rows(by_scope, "scope")[:top],
         "top_ops": top_ops,
     }
+    if view != "host threads":
+        out["gaps"] = idle_gaps(device_events, hlo, calls=calls, top=min(top, 20))
+        out["host"] = host_threads(host_events, tname, calls=calls)
+    return out
+
+
+GAP_BUCKETS_US = (2, 10, 50, 200, 1000)
+
+
+def _op_of(e: dict) -> str:
+    return (e.get("args") or {}).get("hlo_op") or e["name"]
+
+
+def idle_gaps(events: list[dict], hlo: dict | None, *, calls: int | None = None, top: int = 20) -> dict:
+    """Where the device sat idle between the first and the last of ``events`` (kernels of every
+    stream): the idle time per gap length, and per kind of op that ended before and began after a
+    gap (a kind that keeps following gaps is one the host launches late, such as a library call
+    between XLA's command buffers), with the longest gaps themselves. Seconds, per call where
+    ``calls`` is given."""
+    scale = 1e-6 / (calls or 1)
+    order = sorted(events, key=lambda e: e["ts"])
+    edges = [f"<{GAP_BUCKETS_US[0]} us"] + [f"{a}-{b} us" for a, b in zip(GAP_BUCKETS_US, GAP_BUCKETS_US[1:])]
+    edges.append(f">={GAP_BUCKETS_US[-1]} us")
+    buckets = {k: [0.0, 0] for k in edges}
+    before, after = defaultdict(lambda: [0.0, 0]), defaultdict(lambda: [0.0, 0])
+    longest = []
+    end, last = None, None
+    for e in order:
+        if end is not None and e["ts"] > end:
+            gap = e["ts"] - end
+            i = sum(gap >= b for b in GAP_BUCKETS_US)
+            buckets[edges[i]][0] += gap
+            buckets[edges[i]][1] += 1
+            prev_cat = op_category(_op_of(last), hlo) if hlo else "unmapped"
+            next_cat = op_category(_op_of(e), hlo) if hlo else "unmapped"
+            for groups, key in ((before, prev_cat), (after, next_cat)):
+                groups[key][0] += gap
+                groups[key][1] += 1
+            longest.append((gap, _op_of(last), _op_of(e)))
+        if end is None or e["ts"] + e["dur"] >= end:
+            end, last = e["ts"] + e["dur"], e
+    idle = sum(v[0] for v in buckets.values())
+
+    def table(groups: dict, label: str) -> list[dict]:
+        return [{label: k, "s": us * scale, "gaps": n}
+                for k, (us, n) in sorted(groups.items(), key=lambda kv: -kv[1][0])]
+
+    longest.sort(key=lambda g: -g[0])
+    span = (end - order[0]["ts"]) if order else 0.0
+    return {
+        "span_s": span * scale,
+        "idle_s": idle * scale,
+        "gaps": sum(v[1] for v in buckets.values()),
+        "by_length": [{"length": k, "s": us * scale, "gaps": n} for k, (us, n) in buckets.items()],
+        "by_op_before": table(before, "category")[:top],
+        "by_op_after": table(after, "category")[:top],
+        "longest": [{"s": g * 1e-6, "after_op": a, "before_op": b} for g, a, b in longest[:top]],
+    }
+
+
+def _event_kind(name: str) -> str:
+    """A host event's name without its per-instance parts (TraceMe metadata after '#', numbers)."""
+    return re.sub(r"\d+", "N", name.split("#", 1)[0]).strip() or name
+
+
+def host_threads(events: list[dict], tname: dict, *, calls: int | None = None, threads: int = 4,
+                 top: int = 15) -> list[dict]:
+    """The busiest host threads of a device trace: the time each spent inside any traced event
+    (a thread busy nearly all of the calls' wall time sets their pace) and its heaviest kinds of
+    event by their own time. Seconds, per call where ``calls`` is given."""
+    scale = 1e-6 / (calls or 1)
+    per_thread = defaultdict(list)
+    for e in events:
+        per_thread[(e["pid"], e["tid"])].append(e)
+    rows = []
+    for key, evs in per_thread.items():
+        kinds = defaultdict(lambda: [0.0, 0])
+        for e, self_us in _self_times(evs):
+            k = _event_kind(e["name"])
+            kinds[k][0] += self_us
+            kinds[k][1] += 1
+        rows.append({"thread": tname.get(key, str(key)), "busy_s": _union((e["ts"], e["ts"] + e["dur"]) for e in evs) * scale,
+                     "events": len(evs),
+                     "top": [{"event": k, "s": us * scale, "events": n}
+                             for k, (us, n) in sorted(kinds.items(), key=lambda kv: -kv[1][0])[:top]]})
+    rows.sort(key=lambda r: -r["busy_s"])
+    return rows[:threads]
 
 
 def profile_calls(fn, calls: int = 3, *, hlo_text: str | None = None, keep_dir: str | Path | None = None,
-                  top: int = 25, scope_depth: int = 3) -> dict:
+                  top: int = 25, scope_depth: int = 3, steps_per_call: int = 1) -> dict:
     """Trace ``calls`` calls of ``fn()`` (which must block until its result is ready; call it once
-    before, so compilation stays out) and summarise them per call. The raw trace is kept under
+    before, so compilation stays out) and summarise them per call, or per step where each call of
+    ``fn`` runs ``steps_per_call`` steps back to back (the summary's ``calls`` then counts steps). The raw trace is kept under
     ``keep_dir`` if given, else deleted. A profiler that cannot start (no CUPTI, say) gives
     ``{"error": ...}`` instead of raising, so a benchmark still writes its timings."""
     import jax
@@ -300,7 +390,7 @@ def profile_calls(fn, calls: int = 3, *, hlo_text: str | None = None, keep_dir: 
             for _ in range(calls):
                 fn()
             wall = time.perf_counter() - t0
-        summary = summarize(out_dir, hlo_text, wall_s=wall, calls=calls, top=top, scope_depth=scope_depth)
+        summary = summarize(out_dir, hlo_text, wall_s=wall, calls=calls * steps_per_call, top=top, scope_depth=scope_depth)
         if keep_dir:
             summary["trace_dir"] = str(out_dir)
         return summary
@@ -322,6 +412,15 @@ def format_summary(summary: dict, rows: int = 8) -> str:
     lines = [head]
     for r in summary["by_category"][:rows]:
         lines.append(f"  {100 * r['share']:5.1f}%  {1e3 * r['s']:9.3f} ms  {r['category']}")
+    gaps = summary.get("gaps")
+    if gaps and gaps["gaps"]:
+        lines.append(f"idle between kernels: {1e3 * gaps['idle_s']:.2f} ms in {gaps['gaps']} gaps; by length: "
+                     + ", ".join(f"{r['length']} {1e3 * r['s']:.2f} ms" for r in gaps["by_length"] if r["gaps"]))
+        lines.append("  idle before: " + ", ".join(f"{r['category']} {1e3 * r['s']:.2f} ms"
+                                                   for r in gaps["by_op_after"][:4]))
+    for t in (summary.get("host") or [])[:2]:
+        lines.append(f"host thread {t['thread']}: busy {1e3 * t['busy_s']:.2f} ms; "
+                     + ", ".join(f"{r['event']} {1e3 * r['s']:.2f} ms" for r in t["top"][:4]))
     return "\n".join(lines)
 
 

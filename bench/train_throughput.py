@@ -14,6 +14,15 @@ for several seeds under ``--seed-axis map``: XLA counts the body of the seed loo
 Each row also counts the step's convolutions, all and distinct: XLA's GPU backend autotunes every
 distinct one while compiling, so the distinct count tracks the step's compile time there.
 ``--profile N`` adds to each row where N traced steps spent their time (``bench/profile_trace.py``).
+
+``call_return_s`` is the median time until one step's call returned, the device idle before it:
+XLA's GPU runtime launches the step's kernels and graphs before returning, so it is the host's
+share of a step. Each row is timed two ways. ``median_s`` times one step at a time, waiting for each to finish
+before the next starts (so the host's dispatch and the device's start-up are in every step);
+``pipelined`` runs ``--pipeline K`` steps back to back and waits once, as ``train.py``'s loop does
+(it reads metrics only every ``log_every`` steps), so the host prepares a step while the device
+still runs the one before. ``samples_per_s`` is the first; ``pipelined.samples_per_s`` the rate
+a training run sees.
 """
 
 from __future__ import annotations
@@ -25,6 +34,10 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from wavelet_jax.xla_flags import apply_default_flags  # noqa: E402
+
+apply_default_flags()  # the flags train.py runs with, before JAX starts a backend
 
 from bench.common import machine, seed_stacked_train_setup, time_fn, timing_turn, write_result  # noqa: E402
 from bench.profile_trace import format_summary, profile_calls  # noqa: E402
@@ -82,6 +95,9 @@ def main(argv=None) -> int:
                    help="distinct background images per batch: 0 = one per sample; 1 = a simulated task's "
                         "dataset, as the device loader batches it (the background encoder runs once)")
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--pipeline", type=int, default=10, metavar="K",
+                   help="steps dispatched back to back per pipelined timing, waited for once (0: no pipelined timing)")
+    p.add_argument("--pipeline-repeats", type=int, default=5, help="pipelined timings of K steps per row (median taken)")
     p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
     p.add_argument("--variant", default="",
                    help="config variants / key=value pairs as after configs/insertion.py: (e.g. 'cpu' or "
@@ -96,12 +112,16 @@ def main(argv=None) -> int:
     p.add_argument("--profile-top", type=int, default=25, help="heaviest ops and scopes --profile lists (default 25)")
     p.add_argument("--profile-scope-depth", type=int, default=3,
                    help="module-path components a --profile scope keeps (default 3; 6 or so names single layers)")
+    p.add_argument("--dump-hlo", metavar="DIR",
+                   help="write each row's compiled (optimised) HLO here, gzipped, as <dtype>_seeds<S>.hlo.txt.gz")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
     if args.profile_top < 1 or args.profile_scope_depth < 1:
         p.error(f"--profile-top and --profile-scope-depth must be positive, got {args.profile_top} and {args.profile_scope_depth}")
     if args.profile < 0:
         p.error(f"--profile must be a number of steps >= 0, got {args.profile}")
+    if args.pipeline < 0 or args.pipeline_repeats < 1:
+        p.error(f"--pipeline must be >= 0 and --pipeline-repeats >= 1, got {args.pipeline} and {args.pipeline_repeats}")
     if args.profile_dir and not args.profile:
         p.error("--profile-dir keeps the traces of --profile N: give --profile too")
     if not 0 <= args.backgrounds < args.batch:
@@ -150,27 +170,65 @@ def main(argv=None) -> int:
                         **convs)
         step = lowered.compile()  # compiled ahead, so its time is reported apart
         t2 = time.perf_counter()
+        if args.dump_hlo:
+            import gzip
+
+            os.makedirs(args.dump_hlo, exist_ok=True)
+            with gzip.open(os.path.join(args.dump_hlo, f"{dtype}_seeds{num_seeds}.hlo.txt.gz"), "wt") as f:
+                f.write(step.as_text())
         tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
         holder = [state]
 
+        call_s, dispatch = [], []
+
         def run():
+            t_start = time.perf_counter()
             holder[0], m = step(holder[0], batch)
+            call_s.append(time.perf_counter() - t_start)  # until the call returned: the host's launches
             jax.block_until_ready(m["loss"])
 
-        profile = None
+        def run_pipelined():  # K steps dispatched back to back, one wait: train.py's loop
+            m = None
+            t_start = time.perf_counter()
+            for _ in range(args.pipeline):
+                holder[0], m = step(holder[0], batch)
+            dispatch.append(time.perf_counter() - t_start)  # the host's part: until the K-th call returned
+            jax.block_until_ready(m["loss"])
+
+        profile = pipelined = pipelined_profile = None
         with timing_turn(f"{dtype} x{num_seeds} seeds") as turn:  # the device runs only: no host-side counting
             t = time_fn(run, warmup=2, repeats=args.repeats)
+            if args.pipeline:
+                tp = time_fn(run_pipelined, warmup=1, repeats=args.pipeline_repeats)
+                per_step = tp["median_s"] / args.pipeline
+                # How long the host took to hand the device K steps (XLA's GPU runtime launches a
+                # step's kernels and graphs before the call returns): about s_per_step when the host,
+                # not the device, sets the pace.
+                dispatch_per_step = sorted(dispatch)[len(dispatch) // 2] / args.pipeline
+                pipelined = {"steps": args.pipeline, "runs": tp["runs"], "s_per_step": per_step,
+                             "dispatch_s_per_step": dispatch_per_step,
+                             "p10_s_per_step": tp["p10_s"] / args.pipeline, "p90_s_per_step": tp["p90_s"] / args.pipeline,
+                             "samples_per_s": num_seeds * args.batch / per_step}
             if args.profile:
                 keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
                 profile = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep,
                                         top=args.profile_top, scope_depth=args.profile_scope_depth)
+                if args.pipeline:
+                    keep = keep and keep + "_pipelined"
+                    pipelined_profile = profile_calls(run_pipelined, 1, hlo_text=step.as_text(), keep_dir=keep,
+                                                      top=args.profile_top, scope_depth=args.profile_scope_depth,
+                                                      steps_per_call=args.pipeline)
         flops = count(lowered, num_seeds)
-        row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], setup_s=t1 - t0, compile_s=t2 - t1,
+        row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], pipelined=pipelined,
+                   call_return_s=sorted(call_s)[len(call_s) // 2], setup_s=t1 - t0, compile_s=t2 - t1,
                    flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
                    timing_turn_wait_s=turn["wait_s"], ready_wait_s=turn["ready_wait_s"], memory=memory_use(step), **conv_counts(lowered))
         if profile is not None:
             row["profile"] = profile
             tqdm.write(format_summary(profile))
+        if pipelined_profile is not None:
+            row["pipelined"]["profile"] = pipelined_profile
+            tqdm.write("pipelined " + format_summary(pipelined_profile))
         return row
 
     result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": args.cameras,
@@ -194,13 +252,17 @@ def main(argv=None) -> int:
     if one:
         for s, r in result["seeds"].items():
             r["cost_vs_one_seed"] = r["median_s"] / one["median_s"]
-    print(f"{'what':>22} {'ms/step':>9} {'samples/s':>10} {'TFLOP/s':>8}")
+    print(f"{'what':>22} {'ms/step':>9} {'samples/s':>10} {'TFLOP/s':>8} {'pipelined ms/step':>18} {'samples/s':>10}")
     for d, r in result["dtypes"].items():
         tf = f"{r['tflops_per_s']:8.2f}" if r.get("tflops_per_s") else f"{'-':>8}"
-        print(f"{'1 seed ' + d:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f} {tf}")
+        pl = r.get("pipelined")
+        pipe = f" {1e3 * pl['s_per_step']:18.2f} {pl['samples_per_s']:10.1f}" if pl else ""
+        print(f"{'1 seed ' + d:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f} {tf}{pipe}")
     for s, r in result["seeds"].items():
         cost = f"x{r['cost_vs_one_seed']:.2f}" if "cost_vs_one_seed" in r else "(no one-seed row)"
-        print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  {cost}")
+        pl = r.get("pipelined")
+        pipe = f"  pipelined {1e3 * pl['s_per_step']:.2f} ms/step, {pl['samples_per_s']:.1f} samples/s" if pl else ""
+        print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  {cost}{pipe}")
     write_result(args.out, result)
     return 0
 

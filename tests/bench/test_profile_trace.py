@@ -158,6 +158,45 @@ def test_summary_of_a_gpu_trace_counts_stream_kernels_once(tmp_path):
     assert "busy 0.65 ms of 2.60 ms wall (25%)" in text and "__cudnn$convForward" in text
 
 
+def test_gpu_trace_idle_gaps_and_host_threads(tmp_path):
+    # Gaps between the device's kernels (over all streams) by length and by the ops around them;
+    # the host threads' busy time and their heaviest event kinds (numbers and TraceMe metadata dropped).
+    events = [
+        _meta(1, "/device:GPU:0"), _meta(1, None, 7, "Stream #7(Compute)"), _meta(1, None, 8, "Stream #8(MemcpyD2H)"),
+        _meta(2, "/host:CPU"), _meta(2, None, 1, "python"), _meta(2, None, 3, "gpu_execute"),
+        _x(1, 7, 0, 400, "cudnn_kernel_a", "custom-call.3"),
+        _x(1, 7, 401, 99, "gemm_kernel", "gemm_fusion"),  # 1 us gap
+        _x(1, 8, 450, 100, "MemcpyDtoH"),  # overlaps: no gap
+        _x(1, 7, 580, 20, "loop_kernel", "loop_fusion.2"),  # 30 us after the memcpy
+        _x(1, 7, 900, 100, "cudnn_kernel_a", "custom-call.3"),  # 300 us
+        _x(2, 1, 0, 1000, "PjitFunction(step)"),
+        _x(2, 3, 0, 300, "Thunk:#hlo_op=custom-call.3#"),
+        _x(2, 3, 10, 100, "cudnnBackendExecute"),  # nested: its time is its own
+        _x(2, 3, 400, 200, "Thunk:#hlo_op=custom-call.17#"),
+    ]
+    _write_trace(tmp_path / "t.trace.json.gz", events)
+    s = summarize(tmp_path, GPU_HLO, wall_s=1000e-6, calls=1)
+    g = s["gaps"]
+    assert g["gaps"] == 3 and g["idle_s"] == pytest.approx(331e-6) and g["span_s"] == pytest.approx(1000e-6)
+    lengths = {r["length"]: (r["s"], r["gaps"]) for r in g["by_length"]}
+    assert lengths["<2 us"] == (pytest.approx(1e-6), 1)
+    assert lengths["10-50 us"] == (pytest.approx(30e-6), 1)
+    assert lengths["200-1000 us"] == (pytest.approx(300e-6), 1)
+    assert lengths["2-10 us"] == (0.0, 0)
+    assert g["by_op_after"][0] == {"category": "custom-call:__cudnn$convForward", "s": pytest.approx(300e-6), "gaps": 1}
+    assert g["by_op_before"][0]["category"] == "fusion:kLoop"  # the loop fusion ended before the 300 us gap
+    assert g["longest"][0] == {"s": pytest.approx(300e-6), "after_op": "loop_fusion.2", "before_op": "custom-call.3"}
+    assert g["longest"][1]["after_op"] == "MemcpyDtoH"  # the op that ended last before the gap
+    host = {t["thread"]: t for t in s["host"]}
+    assert set(host) == {"python", "gpu_execute"} and s["host"][0]["thread"] == "python"
+    ex = host["gpu_execute"]
+    assert ex["busy_s"] == pytest.approx(500e-6) and ex["events"] == 3
+    kinds = {r["event"]: (r["s"], r["events"]) for r in ex["top"]}
+    assert kinds["Thunk:"] == (pytest.approx(400e-6), 2) and kinds["cudnnBackendExecute"] == (pytest.approx(100e-6), 1)
+    text = format_summary(s)
+    assert "idle between kernels: 0.33 ms in 3 gaps" in text and "host thread python: busy 1.00 ms" in text
+
+
 def test_summary_of_host_threads_counts_nested_ops_by_their_own_time(tmp_path):
     # The CPU backend's view: a while loop's event encloses its body's ops on the same thread.
     events = [

@@ -68,3 +68,30 @@ def test_start_barrier_waits_for_the_others_once(tmp_path, monkeypatch, capsys):
     with timing_turn() as third:
         pass
     assert third["ready_wait_s"] < 0.5
+
+
+def test_a_process_that_exits_before_timing_releases_the_barrier(tmp_path):
+    # A row that fails while compiling exits without timing: its exit still counts as ready, so
+    # the row beside it is timed at once instead of after the barrier's timeout.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=str(repo), BENCH_READY_DIR=str(tmp_path / "ready"), BENCH_READY_COUNT="2",
+               BENCH_READY_TIMEOUT="60")
+    failed = subprocess.run([sys.executable, "-c", "import bench.common; raise SystemExit('compile failed')"],
+                            env=env, capture_output=True, text=True)
+    assert failed.returncode == 1 and "compile failed" in failed.stderr
+    assert len(list((tmp_path / "ready").glob("ready.*.exited"))) == 1
+    t0 = time.perf_counter()
+    timed = subprocess.run([sys.executable, "-c", "from bench.common import timing_turn\n"
+                            "with timing_turn() as t:\n    print(round(t['ready_wait_s'], 3))"],
+                           env=env, capture_output=True, text=True)
+    assert timed.returncode == 0, timed.stderr
+    assert float(timed.stdout) < 5 and time.perf_counter() - t0 < 30
+    after = subprocess.run([sys.executable, "-c", "from bench.common import timing_turn\n"
+                            "with timing_turn():\n    pass"], env=env, capture_output=True, text=True)
+    assert after.returncode == 0
+    assert len(list((tmp_path / "ready").glob("ready.*.exited"))) == 1  # one that timed adds no exit marker

@@ -99,6 +99,16 @@ def normalize_batch(stats: NormStats, batch) -> dict:
     return out
 
 
+def flat_norm(tree) -> jax.Array:
+    """The L2 norm of all of ``tree``'s leaves together, as ``optax.global_norm`` but over one
+    concatenated vector: one reduction instead of one per leaf (a GPU kernel each, the parameter
+    tree has hundreds of leaves); the same value to float32 rounding (the sums run in another order)."""
+    leaves = [jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)]
+    if not leaves:
+        return jnp.zeros((), jnp.float32)
+    return jnp.sqrt(jnp.sum(jnp.square(jnp.concatenate(leaves))))
+
+
 def make_train_step(
     pdef: PolicyDef, tx: optax.GradientTransformation, stats: NormStats, nan_at_step: int = -1
 ) -> Callable:
@@ -121,7 +131,7 @@ def make_train_step(
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, loss=loss, grad_norm=flat_norm(grads))
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return train_step
