@@ -15,14 +15,15 @@ Each row also counts the step's convolutions, all and distinct: XLA's GPU backen
 distinct one while compiling, so the distinct count tracks the step's compile time there.
 ``--profile N`` adds to each row where N traced steps spent their time (``bench/profile_trace.py``).
 
-``call_return_s`` is the median time until one step's call returned, the device idle before it:
-XLA's GPU runtime launches the step's kernels and graphs before returning, so it is the host's
-share of a step. Each row is timed two ways. ``median_s`` times one step at a time, waiting for each to finish
+Each row is timed two ways. ``median_s`` times one step at a time, waiting for each to finish
 before the next starts (so the host's dispatch and the device's start-up are in every step);
 ``pipelined`` runs ``--pipeline K`` steps back to back and waits once, as ``train.py``'s loop does
 (it reads metrics only every ``log_every`` steps), so the host prepares a step while the device
 still runs the one before. ``samples_per_s`` is the first; ``pipelined.samples_per_s`` the rate
-a training run sees.
+a training run sees. XLA's GPU runtime launches a step's kernels and graphs before the call
+returns, so the time until a call returns is the host's share of a step: ``call_return_s`` (median,
+one step at a time, the device idle before it) and ``pipelined.dispatch_s_per_step`` (until the
+K-th pipelined call returned, per step; about ``pipelined.s_per_step`` where the host sets the pace).
 """
 
 from __future__ import annotations
@@ -198,13 +199,12 @@ def main(argv=None) -> int:
         profile = pipelined = pipelined_profile = None
         with timing_turn(f"{dtype} x{num_seeds} seeds") as turn:  # the device runs only: no host-side counting
             t = time_fn(run, warmup=2, repeats=args.repeats)
+            call_return = sorted(call_s)[len(call_s) // 2]  # before the traced calls below add theirs
             if args.pipeline:
                 tp = time_fn(run_pipelined, warmup=1, repeats=args.pipeline_repeats)
                 per_step = tp["median_s"] / args.pipeline
-                # How long the host took to hand the device K steps (XLA's GPU runtime launches a
-                # step's kernels and graphs before the call returns): about s_per_step when the host,
-                # not the device, sets the pace.
-                dispatch_per_step = sorted(dispatch)[len(dispatch) // 2] / args.pipeline
+                timed = sorted(dispatch[1:])  # the timed runs, the warm-up left out
+                dispatch_per_step = timed[len(timed) // 2] / args.pipeline
                 pipelined = {"steps": args.pipeline, "runs": tp["runs"], "s_per_step": per_step,
                              "dispatch_s_per_step": dispatch_per_step,
                              "p10_s_per_step": tp["p10_s"] / args.pipeline, "p90_s_per_step": tp["p90_s"] / args.pipeline,
@@ -220,7 +220,7 @@ def main(argv=None) -> int:
                                                       steps_per_call=args.pipeline)
         flops = count(lowered, num_seeds)
         row = dict(t, samples_per_s=num_seeds * args.batch / t["median_s"], pipelined=pipelined,
-                   call_return_s=sorted(call_s)[len(call_s) // 2], setup_s=t1 - t0, compile_s=t2 - t1,
+                   call_return_s=call_return, setup_s=t1 - t0, compile_s=t2 - t1,
                    flops_per_step=flops, tflops_per_s=flops / t["median_s"] / 1e12 if flops else None,
                    timing_turn_wait_s=turn["wait_s"], ready_wait_s=turn["ready_wait_s"], memory=memory_use(step), **conv_counts(lowered))
         if profile is not None:

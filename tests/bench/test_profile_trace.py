@@ -295,3 +295,26 @@ def test_conv_counts_tells_distinct_convolutions():
 
     x, k, k2 = jnp.ones((1, 3, 8, 8)), jnp.ones((4, 3, 3, 3)), jnp.ones((4, 3, 1, 1))
     assert conv_counts(jax.jit(f).lower(x, k, k2)) == {"convolutions": 4, "distinct_convolutions": 3}
+
+
+def test_train_throughput_times_pipelined_steps_and_the_hosts_share(tmp_path):
+    # The tiny model on the CPU: one step at a time and pipelined, the host's share of each (the
+    # time until a call returned, never more than the step it belongs to), and a traced pipelined
+    # call summarised per step; the default XLA flags recorded with the machine.
+    out = tmp_path / "tt.json"
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "WAVELET_JAX_XLA_DEFAULTS")}
+    r = subprocess.run([sys.executable, "bench/train_throughput.py", "--tiny", "--image", "32x32", "--batch", "2",
+                        "--dtypes", "float32", "--seeds", "1", "--seed-dtype", "float32", "--repeats", "3",
+                        "--pipeline", "3", "--pipeline-repeats", "2", "--profile", "1", "--out", str(out)],
+                       cwd=REPO, capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"}, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert "--xla_gpu_enable_command_buffer=+CONVOLUTION" in result["machine"]["xla_flags"]
+    row = result["seeds"]["1"]
+    pl = row["pipelined"]
+    assert pl["steps"] == 3 and pl["runs"] == 2
+    assert 0 < pl["dispatch_s_per_step"] <= pl["s_per_step"]
+    assert pl["samples_per_s"] == pytest.approx(2 / pl["s_per_step"])
+    assert 0 < row["call_return_s"] <= row["p90_s"]
+    assert "error" not in pl["profile"] and pl["profile"]["calls"] == 3  # one call of 3 steps, per step
+    assert "pipelined ms/step" in r.stdout
