@@ -181,7 +181,11 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int, backgrounds: in
     init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
     # Initialised on the host's CPU backend: the values are random either way, and on a GPU the
     # init program's own compile (its convolutions autotuned at batch 1) would take minutes.
-    with jax.default_device(jax.devices("cpu")[0]):
+    try:
+        host = jax.devices("cpu")[0]
+    except RuntimeError:  # JAX_PLATFORMS without the CPU: the default device does it
+        host = None
+    with jax.default_device(host):
         states = [jax.device_get(init(jnp.int32(s))) for s in range(num_seeds)]
     state = jax.tree.map(lambda *xs: np.stack(xs), *states)
     rng = np.random.default_rng(0)

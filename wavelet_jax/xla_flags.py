@@ -1,6 +1,7 @@
 """XLA flags that the training entry points add to ``XLA_FLAGS`` before JAX starts its backends.
 
-``train.py`` and ``bench/train_throughput.py`` call ``apply_default_flags()`` first thing (XLA reads
+``train.py`` (its in-training evaluation included) and ``bench/train_throughput.py`` call
+``apply_default_flags()`` first thing (XLA reads
 ``XLA_FLAGS`` once, when a backend starts, so later changes are ignored). Each default is added only
 where ``XLA_FLAGS`` does not already name that flag, so a flag given by the user always wins;
 ``WAVELET_JAX_XLA_DEFAULTS=0`` adds none. All of them are GPU flags that the CPU backend accepts and
