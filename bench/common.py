@@ -95,7 +95,7 @@ def _leave_barrier() -> None:
         try:
             Path(where).mkdir(parents=True, exist_ok=True)
             (Path(where) / f"ready.{os.getpid()}.exited").touch()
-        except OSError:
+        except OSError:  # best effort at exit: the others then time after the barrier's timeout
             pass
 
 

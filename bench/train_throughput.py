@@ -171,12 +171,13 @@ def main(argv=None) -> int:
                         **convs)
         step = lowered.compile()  # compiled ahead, so its time is reported apart
         t2 = time.perf_counter()
+        hlo_text = step.as_text() if (args.dump_hlo or args.profile) else None  # once: megabytes at 480x640
         if args.dump_hlo:
             import gzip
 
             os.makedirs(args.dump_hlo, exist_ok=True)
             with gzip.open(os.path.join(args.dump_hlo, f"{dtype}_seeds{num_seeds}.hlo.txt.gz"), "wt") as f:
-                f.write(step.as_text())
+                f.write(hlo_text)
         tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
         holder = [state]
 
@@ -211,11 +212,11 @@ def main(argv=None) -> int:
                              "samples_per_s": num_seeds * args.batch / per_step}
             if args.profile:
                 keep = os.path.join(args.profile_dir, f"{dtype}_seeds{num_seeds}") if args.profile_dir else None
-                profile = profile_calls(run, args.profile, hlo_text=step.as_text(), keep_dir=keep,
+                profile = profile_calls(run, args.profile, hlo_text=hlo_text, keep_dir=keep,
                                         top=args.profile_top, scope_depth=args.profile_scope_depth)
                 if args.pipeline:
                     keep = keep and keep + "_pipelined"
-                    pipelined_profile = profile_calls(run_pipelined, 1, hlo_text=step.as_text(), keep_dir=keep,
+                    pipelined_profile = profile_calls(run_pipelined, 1, hlo_text=hlo_text, keep_dir=keep,
                                                       top=args.profile_top, scope_depth=args.profile_scope_depth,
                                                       steps_per_call=args.pipeline)
         flops = count(lowered, num_seeds)

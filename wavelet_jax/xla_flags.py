@@ -23,18 +23,20 @@ from __future__ import annotations
 import os
 from collections.abc import MutableMapping
 
+# Importing JAX starts no backend, so the flags still take effect after this import.
+from wavelet_jax.models.seed_conv import POINTWISE_ENV_VAR, TRITON_GEMM_OFF
+
 __all__ = ["OPT_OUT_ENV_VAR", "apply_default_flags", "default_flags", "with_default_flags"]
 
 OPT_OUT_ENV_VAR = "WAVELET_JAX_XLA_DEFAULTS"
 COMMAND_BUFFER = "--xla_gpu_enable_command_buffer=+CONVOLUTION"
-TRITON_GEMM_OFF = "--xla_gpu_enable_triton_gemm=false"
 
 
 def default_flags(environ: MutableMapping[str, str] | None = None) -> list[str]:
     """The flags ``apply_default_flags`` would add, given the environment's other settings."""
     env = os.environ if environ is None else environ
     flags = [COMMAND_BUFFER]
-    if env.get("WAVELET_JAX_POINTWISE") == "dot":
+    if env.get(POINTWISE_ENV_VAR) == "dot":
         flags.append(TRITON_GEMM_OFF)
     return flags
 
