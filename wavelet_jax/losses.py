@@ -16,8 +16,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["masked_l1", "safe_norm", "relative_drift", "wpa_loss", "background_params", "policy_loss", "kl_standard_normal"]
+__all__ = ["masked_l1", "safe_norm", "flatten_leaves", "relative_drift", "wpa_loss", "background_params", "policy_loss", "kl_standard_normal"]
 
 RHO_L = 0.05
 RHO_U = 0.20
@@ -57,7 +58,7 @@ def safe_norm(sq: jax.Array) -> jax.Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def _flatten(tree) -> jax.Array:
+def flatten_leaves(tree) -> jax.Array:
     """All leaves as one float32 vector (one op per leaf instead of several: cheaper to compile)."""
     leaves = jax.tree.leaves(tree)
     if not leaves:
@@ -66,11 +67,17 @@ def _flatten(tree) -> jax.Array:
 
 
 def relative_drift(params, params_init, eps: float = WPA_EPS) -> jax.Array:
-    """``r = ||theta - theta0||_2 / (||theta0||_2 + eps)`` over all leaves flattened together."""
-    if jax.tree.structure(params) != jax.tree.structure(params_init):
+    """``r = ||theta - theta0||_2 / (||theta0||_2 + eps)`` over all leaves flattened together.
+
+    ``params_init`` is the same tree, or its leaves already flattened (one vector in tree order, as
+    the train state keeps theta_bg^(0): then no step concatenates it again)."""
+    theta = flatten_leaves(params)
+    if isinstance(params_init, jax.Array | np.ndarray) and np.ndim(params_init) == 1:
+        if params_init.shape[0] != theta.shape[0]:
+            raise ValueError(f"relative_drift: params_init holds {params_init.shape[0]} values for {theta.shape[0]} parameters")
+    elif jax.tree.structure(params) != jax.tree.structure(params_init):
         raise ValueError("relative_drift: params and params_init have different tree structures")
-    theta = _flatten(params)
-    theta0 = jax.lax.stop_gradient(_flatten(params_init))
+    theta0 = jax.lax.stop_gradient(flatten_leaves(params_init))
     return safe_norm(jnp.sum(jnp.square(theta - theta0))) / (jnp.sqrt(jnp.sum(jnp.square(theta0))) + eps)
 
 

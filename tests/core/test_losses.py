@@ -58,6 +58,8 @@ def test_wpa_equals_formula(r):
         assert got == 0.0
     else:
         assert got > 0.0
+    # The reference as the train state keeps it (its leaves as one vector) gives the same drift.
+    assert float(losses.relative_drift(theta, losses.flatten_leaves(init))) == float(losses.relative_drift(theta, init))
 
 
 def test_wpa_gradient_finite_at_init_and_nonzero_outside():
@@ -97,3 +99,10 @@ def test_policy_loss_only_background_encoder_enters_wpa():
     # No WPM: no WPA term, no error.
     loss_nowpm, m = losses.policy_loss(pred, target, None, {"encoder": params["encoder"]}, None)
     assert float(m["wpa"]) == 0.0 and float(loss_nowpm) == 1.0
+
+
+def test_drift_reference_vector_must_fit():
+    init = _tree(1)
+    flat = losses.flatten_leaves(init)
+    with pytest.raises(ValueError, match="params_init holds"):
+        losses.relative_drift(init, flat[:-1])

@@ -115,7 +115,8 @@ class WaveletPolicyDef(PolicyDef):
         out = super().consts(variables)
         if self.cfg.use_wpm:
             # theta_bg^(0): the background encoder as initialised (or as imported), the WPA reference.
-            out["bg_init"] = losses.background_params(variables["params"])
+            # Kept as one vector: the WPA loss compares it with the encoder's leaves flattened.
+            out["bg_init"] = losses.flatten_leaves(losses.background_params(variables["params"]))
         return out
 
     def loss(self, params, consts, batch, key, train=True):
