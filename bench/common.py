@@ -171,14 +171,14 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int, backgrounds: in
 
     from wavelet_jax.data.stats import NormStats
     from wavelet_jax.train.policies import build_policy, zeros_batch
-    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
+    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step, uses_flat_params
 
     stats = NormStats(*(f(14, np.float32) for f in (np.zeros, np.ones, np.zeros, np.ones)))
     pdef = build_policy(config)
     example = zeros_batch(config, 1)
     abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
-    tx = make_optimizer(config, pdef.trainable(abstract))
-    init = jax.jit(lambda s: create_train_state(pdef, tx, s, example))
+    tx = make_optimizer(config, pdef.trainable(abstract), abstract["params"])
+    init = jax.jit(lambda s: create_train_state(pdef, tx, s, example, flat=uses_flat_params(config)))
     # Initialised on the host's CPU backend: the values are random either way, and on a GPU the
     # init program's own compile (its convolutions autotuned at batch 1) would take minutes.
     try:

@@ -204,6 +204,9 @@ def run_config(task: str) -> ml_collections.ConfigDict:
     # vmap: seeds batched in one program (fast); map: one seed after another inside the step,
     # bit-identical to single-seed runs (vmapped seeds differ from them by float rounding only).
     c.seed_axis = "vmap"
+    # True: each seed's parameters as one flat vector in the train state, updated in one pass
+    # (fewer kernels a step on a GPU; wavelet_jax/train/flat.py). Not with seed_axis=map.
+    c.flat_params = False
     # The train step compiled in a thread while the initial state is made (device loader only):
     # on | off | auto (on where the device is not a CPU).
     c.compile_ahead = "auto"

@@ -17,6 +17,7 @@ from configs import common
 from tests.train.common import REPO, tiny_config, write_dataset
 from wavelet_jax.train import ConfigError, finetune, train_and_evaluate
 from wavelet_jax.train.checkpoint import load_policy
+from wavelet_jax.train.flat import as_tree
 from wavelet_jax.train.policies import build_policy, zeros_batch
 
 # --------------------------------------------------------------------------------------------------
@@ -298,7 +299,7 @@ def test_rerun_evaluates_success_at_the_end(tuned, source, data_dir, monkeypatch
             seen["episodes"] = int(config.eval.episodes)
 
         def __call__(self, state):
-            seen["params"] = [np.asarray(x) for x in jax.tree.leaves(state.params)]
+            seen["params"] = [np.asarray(x) for x in jax.tree.leaves(as_tree(state.params))]
             return {"success_lift": np.array([50.0, 100.0]), "success_stack": np.array([25.0, 75.0]),
                     "success_finish": np.array([0.0, 50.0])}
 

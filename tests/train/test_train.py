@@ -121,6 +121,30 @@ def test_two_seeds_in_one_run_equal_two_single_runs(data_dir, tmp_path, seed_axi
             np.testing.assert_allclose(got_val, want_val, rtol=2e-6, atol=0)
 
 
+def test_flat_params_train_as_the_tree(data_dir, tmp_path, capsys):
+    # config.flat_params keeps each seed's parameters as one vector (wavelet_jax.train.flat): the
+    # same arithmetic on the same values (measured: parameters <= 1e-7 apart after 4 steps, the
+    # sums of the clipping norm and of the metrics' grad_norm run in another order). Its latest
+    # checkpoints read back as the tree, and a run resumes from them.
+    cfg = dict(num_steps=4, val_every=2, checkpoint_every=2, log_every=1, **{"optim.eps": 1e-3})
+    train_and_evaluate(tiny_config(data_dir, num_seeds=2, **cfg), tmp_path / "tree")
+    train_and_evaluate(tiny_config(data_dir, num_seeds=2, flat_params=True, **cfg), tmp_path / "flat")
+    tree, flat = final_params(tmp_path / "tree"), final_params(tmp_path / "flat")
+    assert jax.tree.structure(tree) == jax.tree.structure(flat)
+    for a, b in zip(_leaves(flat), _leaves(tree)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    got, want = _train_losses(tmp_path / "flat"), _train_losses(tmp_path / "tree")
+    np.testing.assert_allclose([got[s] for s in (1, 2, 3, 4)], [want[s] for s in (1, 2, 3, 4)], rtol=2e-6)
+    best = load_policy(tmp_path / "flat", "best").variables["params"]
+    assert jax.tree.structure(best) == jax.tree.structure(tree)
+    capsys.readouterr()
+    summary = train_and_evaluate(tiny_config(data_dir, num_seeds=2, flat_params=True, **dict(cfg, num_steps=6)), tmp_path / "flat")
+    assert summary["steps"] == 6 and "from step 4" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="flat_params"):
+        train_and_evaluate(tiny_config(data_dir, flat_params=True, seed_axis="map"), tmp_path / "never")
+    assert not (tmp_path / "never").exists()
+
+
 def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_path):
     # max_train_seconds, or a STOP file in the workdir, ends a command at a checkpoint; the same
     # command again finishes the run and lands on the parameters of an uninterrupted one (run_s2:

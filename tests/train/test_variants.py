@@ -97,7 +97,7 @@ def test_ablation_trains(arg, data):
     if "no_se2md" in arg:
         assert "shared_decoder" in variables["params"]
     assert "world_memory" not in variables["params"]
-    tx = make_optimizer(c, pdef.trainable(variables))
+    tx = make_optimizer(c, pdef.trainable(variables), variables["params"])
     state = create_train_state(pdef, tx, 1, batch, variables=variables)
     step = jit(make_train_step(pdef, tx, stats))
     loss = []

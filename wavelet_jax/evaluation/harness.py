@@ -192,10 +192,12 @@ class TrainingEvaluator:
         self.rollout = make_rollout(self.env, PolicyController(pdef, stats, tuple(config.cameras)), execution)
 
     def __call__(self, state) -> dict:
+        from wavelet_jax.train.flat import as_tree
+
         num_seeds = jax.tree.leaves(state.params)[0].shape[0]
         rates = []
         for i in range(num_seeds):
-            params = jax.tree.map(lambda x: x[i], state.params)
+            params = as_tree(jax.tree.map(lambda x: x[i], state.params))
             consts = jax.tree.map(lambda x: x[i], state.consts)
             res = run_episodes(self.rollout, self.pdef.variables(params, consts), self.episodes, self.batch_size, self.seed)
             rates.append(100.0 * res["stages"].mean(axis=0))

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
@@ -166,6 +167,23 @@ def _check_same_run(config, ck_meta: dict, where: Path, workdir: Path) -> None:
             )
 
 
+def _param_tree(pdef, config, params):
+    """The parameter tree of a latest checkpoint's ``params``: the state holds them as one vector
+    (``FlatParams``: ``{"flat": [S, P]}`` once restored without a target), laid out as the model's
+    initial parameters; a tree (checkpoints written before the flat vector) is returned as it is."""
+    if not (isinstance(params, dict) and set(params) == {"flat"}):
+        return params
+    from wavelet_jax.train.flat import FlatLayout
+    from wavelet_jax.train.policies import zeros_batch
+
+    abstract = jax.eval_shape(pdef.init, jax.random.key(0), zeros_batch(config, 1))
+    layout = FlatLayout.of(abstract["params"])
+    flat = np.asarray(params["flat"])
+    if flat.shape[-1] != layout.size:
+        raise CheckpointError(f"its parameter vector holds {flat.shape[-1]} values, but the model of its config has {layout.size}")
+    return jax.tree.map(np.asarray, layout.unflatten(jnp.asarray(flat)))
+
+
 def load_policy(
     workdir: str | os.PathLike, checkpoint: str | int = "best", seeds: Sequence[int] | None = None
 ) -> LoadedPolicy:
@@ -221,6 +239,7 @@ def load_policy(
         state, ck_meta = out["state"], out["meta"]
         tree = {"params": state["params"], "consts": state["consts"]}
     _check_same_run(config, ck_meta, Path(mngr.directory) / str(step), workdir)
+    tree["params"] = _param_tree(pdef, config, tree["params"])  # after the check: it names a changed config
     stats = NormStats.from_dict(ck_meta["stats"])
     sel = lambda x: np.asarray(x)[np.asarray(index)]  # noqa: E731
     params = jax.tree.map(sel, tree["params"])

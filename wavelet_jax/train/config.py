@@ -64,6 +64,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"config.data.loader must be 'grain' or 'device', got {config.data.loader!r}")
     if config.get("seed_axis", "vmap") not in ("vmap", "map"):
         raise ConfigError(f"config.seed_axis must be 'vmap' or 'map', got {config.seed_axis!r}")
+    if config.get("flat_params", False) and config.get("seed_axis", "vmap") == "map":
+        raise ConfigError("config.flat_params = True needs config.seed_axis = 'vmap' (map keeps the parameter tree, "
+                          "to stay bit for bit its single-seed runs)")
     if config.get("compile_ahead", "auto") not in ("auto", "on", "off"):
         raise ConfigError(f"config.compile_ahead must be 'auto', 'on' or 'off', got {config.compile_ahead!r}")
     if config.get("sharding", "auto") not in ("auto", "seeds", "data"):

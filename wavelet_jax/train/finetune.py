@@ -69,6 +69,7 @@ import ml_collections
 import numpy as np
 
 from wavelet_jax.train.config import ConfigError
+from wavelet_jax.train.flat import FlatParams, as_tree
 
 __all__ = [
     "FINE_SUBBANDS",
@@ -429,7 +430,7 @@ class FineTuning:
         except ckpt.CheckpointError as e:
             raise ConfigError(f"config.finetune.from_workdir = {str(self.source_dir)!r}: {e}") from None
         params = src.variables["params"]
-        want = jax.tree.map(lambda x: tuple(x.shape), state.params)
+        want = jax.tree.map(lambda x: tuple(x.shape), jax.eval_shape(as_tree, state.params))
         have = jax.tree.map(lambda x: tuple(np.shape(x)), params)
         if jax.tree.structure(want) != jax.tree.structure(have) or want != have:
             bad = _first_mismatch(have, want)
@@ -446,18 +447,20 @@ class FineTuning:
                     "use another --workdir"
                 )
         shardings = jax.tree.map(lambda x: x.sharding, state)
-        param_sharding = shardings.params
+        flat = isinstance(state.params, FlatParams)
+        param_sharding = shardings.params.flat if flat else shardings.params  # flat: the vector's one sharding
         init_params = jax.device_put(params, param_sharding)
         if int(start_step) == 0:
             frozen = {k: v for k, v in src.variables.items() if k != "params"}
 
             def start(st, p, other):
                 variables = dict(other, params=p)
+                fp = FlatParams.of(p, st.params.layout) if flat else p
                 return st.replace(
-                    params=p,
-                    opt_state=jax.vmap(tx.init)(p),
+                    params=fp,
+                    opt_state=jax.vmap(tx.init)(fp.flat if flat else fp),
                     consts=jax.vmap(pdef.consts)(variables),
-                    best_params=jax.tree.map(jnp.copy, p),
+                    best_params=jax.tree.map(jnp.copy, fp),
                 )
 
             state = jax.jit(start, out_shardings=shardings, donate_argnums=0)(state, init_params, frozen)
@@ -516,7 +519,7 @@ class FineTuning:
     def on_validation(self, step: int, state, writer) -> None:
         """After each validation (``state`` already holds the updated best): a ``finetune`` row in
         metrics.jsonl and an entry in finetune.json's history."""
-        rows = self._metrics(state.params)
+        rows = self._metrics(as_tree(state.params))
         now = time.time() - self._t0
         best_val = np.asarray(jax.device_get(state.best_val), np.float64)
         best_step = np.asarray(jax.device_get(state.best_step)).astype(int)
@@ -531,8 +534,8 @@ class FineTuning:
         """After the last step: final metrics (final and best-validation parameters), times,
         final success; written to finetune.json ``final`` and a ``finetune_final`` row."""
         wall = time.time() - self._t0
-        final = self._metrics(state.params)
-        best = self._metrics(state.best_params)
+        final = self._metrics(as_tree(state.params))
+        best = self._metrics(as_tree(state.best_params))
         best_val = np.asarray(jax.device_get(state.best_val), np.float64)
         best_step = np.asarray(jax.device_get(state.best_step)).astype(int)
         hist = self.record["history"]

@@ -34,6 +34,7 @@ from wavelet_jax.models.common import count_params
 from wavelet_jax.train import checkpoint as ckpt
 from wavelet_jax.train import finetune
 from wavelet_jax.train.config import ConfigError, check_config, config_fingerprint
+from wavelet_jax.train.flat import as_tree
 from wavelet_jax.train.metrics import MetricsWriter
 from wavelet_jax.train.policies import build_policy, zeros_batch
 from wavelet_jax.train.sharding import make_layout, over_seeds, over_seeds_eval
@@ -43,6 +44,7 @@ from wavelet_jax.train.state import (
     make_optimizer,
     make_train_step,
     update_best,
+    uses_flat_params,
 )
 
 __all__ = ["train_and_evaluate", "NonFiniteLossError", "ConfigError"]
@@ -280,7 +282,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if jax.process_index() == 0:
         print(f"{pdef.name} policy: {num_params / 1e6:.2f} M parameters; {S} seed(s) {seeds}, batch {B}, "
               f"{int(config.num_steps)} steps", flush=True)
-    tx = make_optimizer(config, pdef.trainable(abstract_vars))
+    tx = make_optimizer(config, pdef.trainable(abstract_vars), abstract_vars["params"])
     pretrained = None
     if config.get("pretrained") is not None and any(config.pretrained.values()):
         from wavelet_jax.train.pretrained import load_pretrained
@@ -291,7 +293,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         variables = None
         if pretrained is not None:
             variables = pretrained(pdef.init(jax.random.key(seed, impl="rbg"), example))
-        return create_train_state(pdef, tx, seed, example, variables=variables)
+        return create_train_state(pdef, tx, seed, example, variables=variables, flat=uses_flat_params(config))
 
     layout = make_layout(S, B, config.get("sharding", "auto") if jax.process_count() == 1 else "data")
     abstract_one = jax.eval_shape(init_one, jnp.int32(0))
@@ -427,7 +429,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         writer.write(step, "val", {"l1": val, "best_l1": np.minimum(val, prev_best)})
         ft.on_validation(step, state, writer)
         if improved.any():
-            best = {"params": state.best_params, "consts": state.consts}
+            best = {"params": as_tree(state.best_params), "consts": state.consts}  # the tree, as load_policy reads it
             best_mngr.save(step, args=ocp.args.Composite(
                 params=ocp.args.StandardSave(best),
                 meta=ocp.args.JsonSave(meta({"best_step": _host(state.best_step).tolist(),

@@ -3,7 +3,8 @@
 Every function here works on ONE seed; seed-parallel runs ``jax.vmap`` them over a leading seed
 axis S of the state and the batch (see ``loop.py``), so S seeds cost one compiled program.
 
-  state = create_train_state(pdef, config, key, example_batch)
+  tx = make_optimizer(config, trainable, params)
+  state = create_train_state(pdef, tx, seed, example_batch, flat=uses_flat_params(config))
   state, metrics = train_step(state, batch)          # batch: raw values, normalised inside
   metrics = eval_step(state, batch)                  # deterministic (no dropout)
   state = update_best(state, val_loss)               # best-validation parameters, on device
@@ -21,9 +22,10 @@ import ml_collections
 import optax
 
 from wavelet_jax.data.stats import NormStats
+from wavelet_jax.train.flat import FlatLayout, FlatParams, adamw_from_config, as_tree, make_flat_optimizer
 from wavelet_jax.train.policies import PolicyDef
 
-__all__ = ["TrainState", "make_optimizer", "create_train_state", "make_train_step", "make_eval_step", "update_best"]
+__all__ = ["TrainState", "uses_flat_params", "make_optimizer", "create_train_state", "make_train_step", "make_eval_step", "update_best"]
 
 
 @flax.struct.dataclass
@@ -33,33 +35,41 @@ class TrainState:
     ``rng`` is a raw uint32[2] key: the dropout key of step t is ``fold_in(rng, t)``, so a resumed
     run draws exactly the keys an uninterrupted one would. ``consts`` holds frozen collections and
     the WPA reference theta_bg^(0). ``best_*`` track the best validation loss and its parameters.
+    ``params`` and ``best_params`` are the parameter tree, or, with ``config.flat_params``
+    (``uses_flat_params``), ``FlatParams`` (one float32 vector; ``.tree()`` gives the tree) with
+    the optimiser's state over that vector; ``as_tree`` reads both.
     """
 
     step: jax.Array  # int32 []
-    params: Any
+    params: Any  # FlatParams, or the parameter tree
     opt_state: Any
     consts: Any
     rng: jax.Array  # uint32 [2]
-    best_params: Any
+    best_params: Any  # as params
     best_val: jax.Array  # float32 [] (inf before the first validation)
     best_step: jax.Array  # int32 [] (-1 before the first validation)
 
 
-def make_optimizer(config: ml_collections.ConfigDict, trainable) -> optax.GradientTransformation:
+def uses_flat_params(config: ml_collections.ConfigDict) -> bool:
+    """Whether a run's state holds its parameters as one flat vector (``FlatParams``):
+    ``config.flat_params`` (off by default; not with ``seed_axis="map"``, whose seeds read their
+    parameters as separate leaves, as a one-seed run does, to stay bit for bit their single-seed
+    runs: read out of one vector, XLA's CPU kernels round a few reductions differently for one seed
+    than for several)."""
+    return bool(config.get("flat_params", False))
+
+
+def make_optimizer(config: ml_collections.ConfigDict, trainable, params) -> optax.GradientTransformation:
     """AdamW (paper: lr 1e-4, weight decay 1e-4) with optional warm-up, cosine decay and clipping;
-    parameters marked False in ``trainable`` (frozen BatchNorm) get exactly zero updates."""
-    o = config.optim
-    steps = int(config.num_steps)
-    warmup = int(o.get("warmup_steps", 0))
-    if o.get("schedule", "constant") == "cosine":
-        lr = optax.warmup_cosine_decay_schedule(0.0, o.lr, max(warmup, 1), max(steps, warmup + 1), o.lr * o.get("final_lr_ratio", 0.0))
-    elif warmup > 0:
-        lr = optax.join_schedules([optax.linear_schedule(0.0, o.lr, warmup), optax.constant_schedule(o.lr)], [warmup])
-    else:
-        lr = o.lr
-    tx = optax.adamw(lr, b1=o.get("b1", 0.9), b2=o.get("b2", 0.999), eps=o.get("eps", 1e-8), weight_decay=o.weight_decay)
-    if o.get("grad_clip", 0.0) and o.grad_clip > 0:
-        tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
+    parameters marked False in ``trainable`` (frozen BatchNorm, attention key biases) get exactly
+    zero updates. On the flat parameter vector (``wavelet_jax.train.flat``) of ``params`` (arrays or
+    ``jax.ShapeDtypeStruct``: only the layout is used) where ``uses_flat_params(config)``, else on
+    the tree."""
+    if uses_flat_params(config):
+        return make_flat_optimizer(config, FlatLayout.of(params), trainable)
+    tx, clip = adamw_from_config(config)
+    if clip > 0:
+        tx = optax.chain(optax.clip_by_global_norm(clip), tx)
     labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable)
     # optax.flatten runs the update on one concatenated vector: the same arithmetic per element,
     # far fewer kernels to compile (one per transformation instead of one per parameter leaf).
@@ -67,22 +77,23 @@ def make_optimizer(config: ml_collections.ConfigDict, trainable) -> optax.Gradie
 
 
 def create_train_state(
-    pdef: PolicyDef, tx: optax.GradientTransformation, seed, example_batch, variables=None
+    pdef: PolicyDef, tx: optax.GradientTransformation, seed, example_batch, variables=None, flat: bool = False
 ) -> TrainState:
     """A fresh state of one seed (an int, or a traced int32 scalar under jit).
 
     Parameters are initialised from an ``rbg`` key (XLA compiles its generator far faster than
     threefry's, which matters for the first run on a CPU); the dropout root key is a threefry key,
     whose draws are the same whether or not the step is vmapped over seeds. ``variables`` (e.g. with
-    imported ImageNet weights) replaces the random initialisation.
+    imported ImageNet weights) replaces the random initialisation. ``flat``: the parameters as
+    ``FlatParams`` (``uses_flat_params(config)``; ``tx`` made by ``make_optimizer`` for the same config).
     """
     if variables is None:
         variables = pdef.init(jax.random.key(seed, impl="rbg"), example_batch)
-    params = variables["params"]
+    params = FlatParams.of(variables["params"]) if flat else variables["params"]
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
-        opt_state=tx.init(params),
+        opt_state=tx.init(params.flat if flat else params),
         consts=pdef.consts(variables),
         rng=jax.random.key_data(jax.random.fold_in(jax.random.key(seed), 1)),
         # A distinct buffer: ``params`` is donated to the train step while ``best_params`` lives on.
@@ -122,15 +133,20 @@ def make_train_step(
         key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
         nb = normalize_batch(stats, batch)
 
-        def loss_fn(params):
-            loss, metrics = pdef.loss(params, state.consts, nb, key, train=True)
+        flat = isinstance(state.params, FlatParams)
+        as_params = state.params.layout.unflatten if flat else (lambda p: p)
+
+        def loss_fn(p):
+            loss, metrics = pdef.loss(as_params(p), state.consts, nb, key, train=True)
             if nan_at_step >= 0:
                 loss = jnp.where(state.step == nan_at_step, jnp.nan, loss)
             return loss, metrics
 
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        # Flat: the gradient is one vector (the transpose of the layout's split), updated in one pass.
+        p = state.params.flat if flat else state.params
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(p)
+        updates, opt_state = tx.update(grads, state.opt_state, p)
+        params = state.params.replace(flat=p + updates) if flat else optax.apply_updates(p, updates)
         metrics = dict(metrics, loss=loss, grad_norm=flat_norm(grads))
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
@@ -142,7 +158,7 @@ def make_eval_step(pdef: PolicyDef, stats: NormStats) -> Callable:
 
     def eval_step(state: TrainState, batch):
         nb = normalize_batch(stats, batch)
-        _, metrics = pdef.loss(state.params, state.consts, nb, jax.random.key(0), train=False)
+        _, metrics = pdef.loss(as_tree(state.params), state.consts, nb, jax.random.key(0), train=False)
         n = jnp.asarray(batch["qpos"].shape[0], jnp.float32)
         return {"l1_sum": metrics["l1"] * n, "count": n}
 

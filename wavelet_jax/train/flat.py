@@ -1,0 +1,214 @@
+"""The trained parameters as one flat float32 vector, and the optimiser that updates it.
+
+With ``config.flat_params`` a train state keeps its parameters as ``FlatParams``: every leaf of the
+parameter tree, raveled, in tree order, in one vector (each leaf starting at a multiple of
+``ALIGN`` entries), with the tree's layout as static data. The step reads the tree through
+``FlatLayout.unflatten`` (``jnp.split``, whose transpose is one concatenation, so the gradient
+arrives as one vector too), and the optimiser updates the vector in one elementwise pass. Kept as a
+tree, the parameters cost the step one kernel per leaf or more on a GPU (the new value of each of
+the Wavelet Policy's hundreds of leaves, the slices of a flattened update, copies), kernels of a
+few microseconds each that the device runs one after another.
+
+  layout = FlatLayout.of(params)            # params: arrays or jax.ShapeDtypeStruct
+  fp = FlatParams.of(params)                # FlatParams(flat=f32[P], layout=layout)
+  params = fp.tree()                        # the tree again (leading axes, e.g. seeds, kept)
+  params = as_tree(state.params)            # either layout of a train state
+
+Checkpoints of the latest state hold the vector (``params.flat``, ``best_params.flat``); the best
+checkpoint holds the parameter tree (``wavelet_jax.train.loop``), and ``load_policy`` gives the
+tree from either.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+__all__ = ["ALIGN", "FlatLayout", "FlatParams", "as_tree", "adamw_from_config", "make_flat_optimizer"]
+
+
+ALIGN = 64  # float32 entries (256 bytes): where each leaf starts in the vector
+
+
+@dataclasses.dataclass(frozen=True)
+class FlatLayout:
+    """Where each leaf of a parameter tree lives in the flat vector (hashable: static under jit).
+
+    Each leaf starts at a multiple of ``align`` entries, the rest of its last block zeros: a slice
+    of the vector that XLA hands to a library call (cuDNN, cuBLAS) as a view keeps the alignment an
+    array of its own would have (cuDNN failed, status 5003, on a step whose leaves were packed)."""
+
+    treedef: Any  # jax.tree_util.PyTreeDef
+    shapes: tuple[tuple[int, ...], ...]
+    align: int = ALIGN
+
+    @classmethod
+    def of(cls, tree, align: int = ALIGN) -> "FlatLayout":
+        leaves, treedef = jax.tree.flatten(tree)
+        for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+            if jnp.dtype(leaf.dtype) != jnp.float32:
+                raise ValueError(
+                    f"FlatLayout: parameter {jax.tree_util.keystr(path)} is {jnp.dtype(leaf.dtype)}; "
+                    "the flat parameter vector holds float32 leaves only"
+                )
+        if int(align) < 1:
+            raise ValueError(f"FlatLayout: align must be >= 1, got {align}")
+        return cls(treedef, tuple(tuple(int(d) for d in leaf.shape) for leaf in leaves), int(align))
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        """Each leaf's number of values."""
+        return tuple(math.prod(s) for s in self.shapes)
+
+    @property
+    def spans(self) -> tuple[int, ...]:
+        """Each leaf's run of the vector: its size rounded up to a multiple of ``align``."""
+        return tuple(-(-n // self.align) * self.align for n in self.sizes)
+
+    @property
+    def size(self) -> int:
+        """The vector's length (padding included)."""
+        return sum(self.spans)
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        """Start of each leaf in the vector."""
+        return tuple(int(o) for o in np.cumsum((0,) + self.spans[:-1]))
+
+    def flatten(self, tree) -> jax.Array:
+        """``tree``'s leaves in one float32 vector; leading axes beyond the layout's (seeds) are kept."""
+        leaves, treedef = jax.tree.flatten(tree)
+        if treedef != self.treedef:
+            raise ValueError(f"FlatLayout.flatten: the tree's structure {treedef} is not the layout's {self.treedef}")
+        if not leaves:
+            return jnp.zeros((0,), jnp.float32)
+        lead = jnp.shape(leaves[0])[: jnp.ndim(leaves[0]) - len(self.shapes[0])]
+        parts = []
+        for leaf, shape, n, span in zip(leaves, self.shapes, self.sizes, self.spans):
+            if tuple(jnp.shape(leaf)) != tuple(lead) + shape:
+                raise ValueError(f"FlatLayout.flatten: a leaf of shape {jnp.shape(leaf)} where the layout has {tuple(lead) + shape}")
+            parts.append(jnp.reshape(jnp.asarray(leaf, jnp.float32), tuple(lead) + (-1,)))
+            if span > n:
+                parts.append(jnp.zeros(tuple(lead) + (span - n,), jnp.float32))
+        return jnp.concatenate(parts, axis=-1)
+
+    def unflatten(self, flat: jax.Array):
+        """The parameter tree of ``flat`` (``[..., P]``; its leading axes go before each leaf's shape).
+
+        One ``jnp.split`` at every leaf's start and end rather than slices: its transpose is one
+        concatenation, so the gradient of a loss of the tree is one vector (a slice's transpose is a
+        full-length pad per leaf)."""
+        if flat.shape[-1] != self.size:
+            raise ValueError(f"FlatLayout.unflatten: a vector of {flat.shape[-1]} values for a layout of {self.size}")
+        lead = tuple(flat.shape[:-1])
+        cuts, which, pos = [], [], 0
+        for n, span in zip(self.sizes, self.spans):
+            which.append(len(cuts))  # the piece that starts here
+            cuts.append(pos + n)
+            if span > n:
+                cuts.append(pos + span)  # the padding is a piece of its own
+            pos += span
+        parts = jnp.split(flat, cuts[:-1], axis=-1) if len(cuts) > 1 else [flat]
+        leaves = [parts[w].reshape(lead + s) for w, s in zip(which, self.shapes)]
+        return jax.tree.unflatten(self.treedef, leaves)
+
+    def segments(self, mask_tree) -> tuple[tuple[int, int], ...]:
+        """The ``[start, stop)`` runs of the vector whose leaves are False in ``mask_tree`` (a bool per
+        leaf, structured like the parameters), adjacent leaves merged."""
+        flags, treedef = jax.tree.flatten(mask_tree)
+        if treedef != self.treedef:
+            raise ValueError(f"FlatLayout.segments: the mask's structure {treedef} is not the layout's {self.treedef}")
+        runs: list[list[int]] = []
+        for flag, start, size in zip(flags, self.offsets, self.spans):
+            if bool(flag) or size == 0:
+                continue
+            if runs and runs[-1][1] == start:
+                runs[-1][1] = start + size
+            else:
+                runs.append([start, start + size])
+        return tuple((a, b) for a, b in runs)
+
+
+@flax.struct.dataclass
+class FlatParams:
+    """A parameter tree held as one float32 vector ``flat`` (``[P]``, or ``[S, P]`` for S seeds)."""
+
+    flat: jax.Array
+    layout: FlatLayout = flax.struct.field(pytree_node=False)
+
+    @classmethod
+    def of(cls, tree, layout: FlatLayout | None = None) -> "FlatParams":
+        layout = FlatLayout.of(tree) if layout is None else layout
+        return cls(flat=layout.flatten(tree), layout=layout)
+
+    def tree(self):
+        """The parameter tree (leaves with the vector's leading axes first)."""
+        return self.layout.unflatten(self.flat)
+
+
+def as_tree(params):
+    """The parameter tree of ``params``: a ``FlatParams``'s tree, or ``params`` itself (a tree)."""
+    return params.tree() if isinstance(params, FlatParams) else params
+
+
+def adamw_from_config(config: ml_collections.ConfigDict) -> tuple[optax.GradientTransformation, float]:
+    """The config's AdamW (paper: lr 1e-4, weight decay 1e-4) with its warm-up and cosine decay,
+    and the global-norm clip to apply before it (0: none)."""
+    o = config.optim
+    steps = int(config.num_steps)
+    warmup = int(o.get("warmup_steps", 0))
+    if o.get("schedule", "constant") == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(0.0, o.lr, max(warmup, 1), max(steps, warmup + 1), o.lr * o.get("final_lr_ratio", 0.0))
+    elif warmup > 0:
+        lr = optax.join_schedules([optax.linear_schedule(0.0, o.lr, warmup), optax.constant_schedule(o.lr)], [warmup])
+    else:
+        lr = o.lr
+    adamw = optax.adamw(lr, b1=o.get("b1", 0.9), b2=o.get("b2", 0.999), eps=o.get("eps", 1e-8), weight_decay=o.weight_decay)
+    return adamw, float(o.get("grad_clip", 0.0) or 0.0)
+
+
+def _in_segments(n: int, segments) -> jax.Array:
+    """bool[n]: True inside any of ``segments`` (an iota compare per run, fused by XLA; no constant
+    of n values in the program)."""
+    idx = jax.lax.iota(jnp.int32, n)
+    inside = jnp.zeros((n,), bool)
+    for a, b in segments:
+        inside = inside | ((idx >= a) & (idx < b))
+    return inside
+
+
+def make_flat_optimizer(config: ml_collections.ConfigDict, layout: FlatLayout, trainable) -> optax.GradientTransformation:
+    """AdamW (with the config's warm-up, cosine decay and clipping) on the flat parameter vector.
+
+    Leaves marked False in ``trainable`` (frozen BatchNorm, attention key biases) get exactly zero
+    updates, and their gradients neither enter the clipping norm nor change the moments of the
+    others: their entries of the update are zeroed after AdamW, whose arithmetic is elementwise."""
+    adamw, clip = adamw_from_config(config)
+    frozen = layout.segments(trainable)
+    n = layout.size
+
+    def init(params):
+        return adamw.init(params)
+
+    def update(grads, state, params=None):
+        if frozen:
+            keep = ~_in_segments(n, frozen)
+            grads = jnp.where(keep, grads, 0.0)
+        if clip > 0:
+            # optax.clip_by_global_norm over the trainable entries (the frozen ones are zero here).
+            norm = jnp.sqrt(jnp.sum(jnp.square(grads)))
+            grads = jnp.where(norm < clip, grads, grads / jnp.where(norm < clip, 1.0, norm) * clip)
+        updates, state = adamw.update(grads, state, params)
+        if frozen:
+            updates = jnp.where(keep, updates, 0.0)
+        return updates, state
+
+    return optax.GradientTransformation(init, update)
