@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
+from wavelet_jax import losses
 from wavelet_jax.data.stats import NormStats
 from wavelet_jax.train.flat import FlatLayout, FlatParams, adamw_from_config, as_tree, make_flat_optimizer
 from wavelet_jax.train.policies import PolicyDef
@@ -114,10 +115,7 @@ def flat_norm(tree) -> jax.Array:
     """The L2 norm of all of ``tree``'s leaves together, as ``optax.global_norm`` but over one
     concatenated vector: one reduction instead of one per leaf (a GPU kernel each, the parameter
     tree has hundreds of leaves); the same value to float32 rounding (the sums run in another order)."""
-    leaves = [jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)]
-    if not leaves:
-        return jnp.zeros((), jnp.float32)
-    return jnp.sqrt(jnp.sum(jnp.square(jnp.concatenate(leaves))))
+    return jnp.sqrt(jnp.sum(jnp.square(losses.flatten_leaves(tree))))
 
 
 def make_train_step(
