@@ -11,7 +11,10 @@ it ops are grouped by name only. The benchmarks call ``profile_calls`` (their ``
 traces N calls of a compiled function in-process and returns the same summary.
 
 On a GPU the kernel timeline of each stream is what is summed (the trace's derived "XLA Ops" lines
-repeat the same time and are left out); on a CPU, the XLA ops on the host threads, each counted for
+repeat the same time and are left out). A kernel that XLA ran inside one of its command buffers (CUDA
+graphs) carries the command buffer as its op, so it is put down to the program's instruction whose
+name the kernel bears (XLA names a fusion's kernel after the fusion); a library kernel there (cuDNN,
+cuBLAS), which bears no instruction's name, is grouped by what its name says it does. On a CPU, the XLA ops on the host threads, each counted for
 its own time only (a while loop's event encloses its body's ops).
 """
 
@@ -94,13 +97,39 @@ def parse_hlo(text: str) -> dict:
     return instructions
 
 
+_NOT_IN_NAME = re.compile(r"[^0-9A-Za-z_]")
+_SUFFIX = re.compile(r"_\d+$")
+# What a library kernel does, from words in its name (cuDNN's and cuBLAS's kernels on NVIDIA GPUs).
+_LIBRARY_KERNELS = (("fprop", "convolution forward"), ("dgrad", "convolution input gradient"),
+                    ("wgrad", "convolution filter gradient"), ("conv", "convolution"),
+                    ("gemm", "matrix product"), ("nvjet", "matrix product"), ("gemv", "matrix product"))
+
+
+def kernel_index(hlo: dict) -> dict:
+    """``{kernel name: instruction}`` for the instructions of a parsed HLO module: a kernel bears its
+    instruction's name with every character but letters, digits and ``_`` made ``_``."""
+    return {_NOT_IN_NAME.sub("_", name): name for name in hlo if not name.startswith("__")}
+
+
+def library_kind(kernel: str) -> str | None:
+    """What a library kernel does, from its name (``None`` for a name that says nothing known)."""
+    low = kernel.lower()
+    for word, kind in _LIBRARY_KERNELS:
+        if word in low:
+            return kind
+    return None
+
+
 def op_category(name: str, hlo: dict | None) -> str:
     """What kind of work the XLA op ``name`` does, from its HLO: the custom-call target (cuDNN
     convolution, cuBLAS matrix product, cuSOLVER, ...), a fusion's main work (its convolution or
     matrix product, else its fusion kind), or the opcode."""
     info = (hlo or {}).get(name)
     if info is None:
-        return "memcpy" if name.lower().startswith(("memcpy", "memset")) else "unmapped"
+        if name.lower().startswith(("memcpy", "memset")):
+            return "memcpy"
+        kind = library_kind(name) if hlo else None
+        return f"kernel:{kind}" if kind else "unmapped"
     opcode = info["opcode"]
     if opcode == "custom-call":
         return f"custom-call:{info.get('target', '?')}"
@@ -239,11 +268,14 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
             continue
         per_thread[key].append(e)
     hlo = parse_hlo(hlo_text) if hlo_text else None
+    kernels = kernel_index(hlo) if hlo else None
     by_op = defaultdict(lambda: [0.0, 0])
     intervals = []
+    by_kernel_name = 0
     for evs in per_thread.values():
         for e, self_us in _self_times(evs):
-            op = (e.get("args") or {}).get("hlo_op") or e["name"]
+            op = _op_of(e, hlo, kernels)
+            by_kernel_name += hlo is not None and op in hlo and op != (e.get("args") or {}).get("hlo_op")
             by_op[op][0] += self_us
             by_op[op][1] += 1
             intervals.append((e["ts"], e["ts"] + e["dur"]))
@@ -280,12 +312,13 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
         "op_time_s": op_us * scale,
         "busy_fraction_of_wall": busy_us * 1e-6 / wall_s if wall_s else None,
         "events": sum(n for _, n in by_op.values()),
+        "events_by_kernel_name": by_kernel_name,  # kernels put down to an instruction inside a command buffer
         "by_category": rows(by_cat, "category"),
         "by_scope": rows(by_scope, "scope")[:top],
         "top_ops": top_ops,
     }
     if view != "host threads":
-        out["gaps"] = idle_gaps(device_events, hlo, calls=calls, top=min(top, 20))
+        out["gaps"] = idle_gaps(device_events, hlo, calls=calls, top=min(top, 20), kernels=kernels)
         out["host"] = host_threads(host_events, tname, calls=calls)
     return out
 
@@ -293,11 +326,19 @@ def summarize(trace: str | Path, hlo_text: str | None = None, *, wall_s: float |
 GAP_BUCKETS_US = (2, 10, 50, 200, 1000)
 
 
-def _op_of(e: dict) -> str:
-    return (e.get("args") or {}).get("hlo_op") or e["name"]
+def _op_of(e: dict, hlo: dict | None = None, kernels: dict | None = None) -> str:
+    """The op a kernel event counts for: its ``hlo_op``; where that is no instruction of the program
+    (a command buffer), the instruction whose name the kernel bears (or, for a kernel XLA split in
+    several, bore before a ``_N`` suffix), else the kernel's own name."""
+    op = (e.get("args") or {}).get("hlo_op") or e["name"]
+    if not hlo or op in hlo or kernels is None:
+        return op
+    name = _NOT_IN_NAME.sub("_", e["name"])
+    return kernels.get(name) or kernels.get(_SUFFIX.sub("", name)) or e["name"]
 
 
-def idle_gaps(events: list[dict], hlo: dict | None, *, calls: int | None = None, top: int = 20) -> dict:
+def idle_gaps(events: list[dict], hlo: dict | None, *, calls: int | None = None, top: int = 20,
+              kernels: dict | None = None) -> dict:
     """Where the device sat idle between the first and the last of ``events`` (kernels of every
     stream): the idle time per gap length, and per kind of op that ended before and began after a
     gap (a kind that keeps following gaps is one the host launches late, such as a library call
@@ -317,12 +358,13 @@ def idle_gaps(events: list[dict], hlo: dict | None, *, calls: int | None = None,
             i = sum(gap >= b for b in GAP_BUCKETS_US)
             buckets[edges[i]][0] += gap
             buckets[edges[i]][1] += 1
-            prev_cat = op_category(_op_of(last), hlo) if hlo else "unmapped"
-            next_cat = op_category(_op_of(e), hlo) if hlo else "unmapped"
+            prev_op, next_op = _op_of(last, hlo, kernels), _op_of(e, hlo, kernels)
+            prev_cat = op_category(prev_op, hlo) if hlo else "unmapped"
+            next_cat = op_category(next_op, hlo) if hlo else "unmapped"
             for groups, key in ((before, prev_cat), (after, next_cat)):
                 groups[key][0] += gap
                 groups[key][1] += 1
-            longest.append((gap, _op_of(last), _op_of(e)))
+            longest.append((gap, prev_op, next_op))
         if end is None or e["ts"] + e["dur"] >= end:
             end, last = e["ts"] + e["dur"], e
     idle = sum(v[0] for v in buckets.values())

@@ -158,6 +158,35 @@ def test_summary_of_a_gpu_trace_counts_stream_kernels_once(tmp_path):
     assert "busy 0.65 ms of 2.60 ms wall (25%)" in text and "__cudnn$convForward" in text
 
 
+def test_kernels_inside_a_command_buffer_count_for_the_instruction_they_are_named_after(tmp_path):
+    # Inside XLA's command buffers every kernel carries the command buffer as its op. A fusion's kernel
+    # bears the fusion's name ("." made "_", a "_N" suffix where XLA split it); a library kernel bears
+    # none and is grouped by what its name says it does.
+    cb = "command_buffer_1"
+    events = [
+        _meta(1, "/device:GPU:0"), _meta(1, None, 7, "Stream #7(Compute)"),
+        _x(1, 7, 0, 100, "loop_fusion_2", cb),
+        _x(1, 7, 100, 50, "gemm_fusion_1", cb),
+        _x(1, 7, 150, 200, "sm90_xmma_wgrad_implicit_gemm_bf16bf16", cb),
+        _x(1, 7, 350, 20, "sm90_xmma_gemm_bf16bf16_tn", cb),
+        _x(1, 7, 370, 30, "a_kernel_of_no_known_kind", cb),
+        _x(1, 7, 400, 40, "gemm_kernel", "gemm_fusion"),  # outside a command buffer: its own op as before
+    ]
+    _write_trace(tmp_path / "t.trace.json.gz", events)
+    s = summarize(tmp_path, GPU_HLO, wall_s=500e-6, calls=1)
+    ops = {r["op"]: r for r in s["top_ops"]}
+    assert ops["loop_fusion.2"]["category"] == "fusion:kLoop" and ops["loop_fusion.2"]["scope"] == "step/forward/solve"
+    assert ops["gemm_fusion"]["events"] == 2 and ops["gemm_fusion"]["s"] == pytest.approx(90e-6)
+    assert ops["sm90_xmma_wgrad_implicit_gemm_bf16bf16"]["category"] == "kernel:convolution filter gradient"
+    assert ops["sm90_xmma_gemm_bf16bf16_tn"]["category"] == "kernel:matrix product"
+    assert ops["a_kernel_of_no_known_kind"]["category"] == "unmapped"
+    assert cb not in ops
+    assert s["events_by_kernel_name"] == 2
+    assert s["gaps"]["gaps"] == 0
+    without_hlo = summarize(tmp_path, None, wall_s=500e-6, calls=1)
+    assert without_hlo["top_ops"][0]["op"] == cb and without_hlo["events_by_kernel_name"] == 0
+
+
 def test_gpu_trace_idle_gaps_and_host_threads(tmp_path):
     # Gaps between the device's kernels (over all streams) by length and by the ops around them;
     # the host threads' busy time and their heaviest event kinds (numbers and TraceMe metadata dropped).
