@@ -24,9 +24,9 @@ order of the sums differs, so the outputs agree to float32 rounding.
 * ``slices`` (default): ``max_pool_3x3s2`` below: the maximum over the nine strided slices of the
   padded input, which also records which of the nine won (the first maximum in row-major window
   order, the element XLA's select-and-scatter picks), and a gradient that sends each output's
-  cotangent back to that element through nine interior-padded copies. The forward is exact; the
-  gradient equals XLA's up to the order in which an input that wins several windows adds their
-  cotangents.
+  cotangent back to that element, the input grid written as its four 2x2 phases, each a sum of
+  at most four shifted picks (``_pool_backward``). The forward is exact; the gradient equals XLA's
+  up to the order in which an input that wins several windows adds their cotangents.
 * ``window``: ``flax.linen.max_pool`` (XLA's reduce-window; its gradient is XLA's
   select-and-scatter, one of the step's heaviest kernels on a GPU at 480x640).
 
@@ -145,6 +145,38 @@ def _pool_forward(x):
     return best, arg
 
 
+def _pool_backward(arg: jax.Array, ct: jax.Array, h: int, w: int) -> jax.Array:
+    """The input cotangent ``[B, h, w, C]`` of the pool from its outputs' cotangents ``ct`` and the
+    winning tap ``arg`` of each window, written as the four 2x2 phases of the input grid.
+
+    Output ``(r, s)``'s tap ``(i, j)`` read input pixel ``(2r - 1 + i, 2s - 1 + j)``. So an even
+    input row ``2k`` is read only by output row ``k`` (tap row 1), an odd row ``2k + 1`` by output
+    rows ``k`` (tap row 2) and ``k + 1`` (tap row 0); columns alike. Each phase is then a sum of at
+    most four picked cotangents, shifted by at most one output pixel, and the input grid is the
+    phases interleaved: each element gathers one to four terms, against nine interior-padded copies
+    of the whole grid added up.
+    """
+    b, ho, wo, c = ct.shape
+    zero = jnp.zeros((), ct.dtype)
+
+    def picked(k: int, down: int = 0, right: int = 0) -> jax.Array:
+        """Cotangents of the windows whose winner is tap ``k``, read ``down`` rows and ``right``
+        columns further on (zero past the last window)."""
+        p = jnp.where(arg == k, ct, zero)
+        if down or right:
+            p = lax.pad(p[:, down:, right:], zero, ((0, 0, 0), (0, down, 0), (0, right, 0), (0, 0, 0)))
+        return p
+
+    even_even = picked(4)
+    even_odd = picked(5) + picked(3, right=1)
+    odd_even = picked(7) + picked(1, down=1)
+    odd_odd = picked(8) + picked(6, right=1) + picked(2, down=1) + picked(0, down=1, right=1)
+    even_rows = jnp.stack([even_even, even_odd], axis=3).reshape(b, ho, 2 * wo, c)
+    odd_rows = jnp.stack([odd_even, odd_odd], axis=3).reshape(b, ho, 2 * wo, c)
+    grid = jnp.stack([even_rows, odd_rows], axis=2).reshape(b, 2 * ho, 2 * wo, c)
+    return grid[:, :h, :w]  # an odd size's last phase row or column lies past the input
+
+
 def max_pool_3x3s2(x: jax.Array) -> jax.Array:
     """ResNet's max-pool (window 3, stride 2, padding 1 of -inf) of ``x [B, H, W, C]``.
 
@@ -166,17 +198,7 @@ def _max_pool_for(h: int, w: int):
         return _pool_forward(x)[0]
 
     def pool_bwd(arg, ct):
-        zero = jnp.zeros((), ct.dtype)
-        total = None
-        for k in range(9):
-            i, j = divmod(k, 3)
-            picked = jnp.where(arg == k, ct, zero)
-            # Output (r, s) of tap (i, j) read input pixel (i - 1 + 2r, j - 1 + 2s): pad the picked
-            # cotangents back onto the input grid (stride 2 = one interior zero between them).
-            back = lax.pad(picked, zero, ((0, 0, 0), (i - 1, h - i - 2 * ho + 2, 1),
-                                          (j - 1, w - j - 2 * wo + 2, 1), (0, 0, 0)))
-            total = back if total is None else total + back
-        return (total,)
+        return (_pool_backward(arg, ct, h, w),)
 
     pool.defvjp(_pool_forward, pool_bwd)  # residual: the winning tap of each window
     return pool
