@@ -232,11 +232,12 @@ def test_efficientnet_depthwise_impls_agree_and_bad_name_is_clear():
         EfficientNetB0(depthwise="fft", **TINY_EFFNET).apply(variables, x)
 
 
-@pytest.mark.parametrize("size", [(16, 22), (17, 23), (15, 15)])
-def test_space_to_depth_stem_equals_conv1(size):
+@pytest.mark.parametrize("size, channels", [((16, 22), 3), ((17, 23), 3), ((15, 15), 3), ((16, 22), 2)])
+def test_space_to_depth_stem_equals_conv1(size, channels):
     """conv1 as a 4x4/1 convolution of 2x2 pixel blocks computes the 7x7/2 convolution (values and
-    the kernel's gradient, even and odd sizes), vmapped over seeds too, with the very same parameter."""
-    x = jax.random.normal(jax.random.key(30), (2, *size, 3))
+    the kernel's gradient, even and odd sizes; RGB's 12 block channels padded to 16, 2 channels' 8
+    not), vmapped over seeds too, with the very same parameter."""
+    x = jax.random.normal(jax.random.key(30), (2, *size, channels))
     reference = make_conv(8, 7, 2, 3, jnp.float32, "conv1")
     ref_vars = reference.init(jax.random.key(31), x)
     stem = SpaceToDepthStem(8, name="conv1")
@@ -251,8 +252,8 @@ def test_space_to_depth_stem_equals_conv1(size):
     seeds = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), variables)  # two seeds' kernels
     batched = jax.vmap(lambda v: stem.apply(v, x))(seeds)
     np.testing.assert_allclose(batched[1], reference.apply(jax.tree.map(lambda a: 2 * a, ref_vars), x), rtol=1e-5, atol=2e-5)
-    with pytest.raises(ValueError, match=r"kernel \(5, 5, 3, 8\) is not \[7, 7, 3, F\]"):
-        space_to_depth_conv7x7s2(x, jnp.zeros((5, 5, 3, 8)))
+    with pytest.raises(ValueError, match=rf"kernel \(5, 5, {channels}, 8\) is not \[7, 7, {channels}, F\]"):
+        space_to_depth_conv7x7s2(x, jnp.zeros((5, 5, channels, 8)))
 
 
 def test_resnet18_stems_agree_and_bad_stem_is_clear():

@@ -155,7 +155,9 @@ def space_to_depth_conv7x7s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
     The padded input is cut into 2x2 pixel blocks stacked along the channels (``[B, H'/2, W'/2, 4C]``)
     and the kernel, padded to 8x8 with zeros, into the matching 4x4 kernel of ``4C`` channels: output
     pixel ``i`` reads padded rows ``2i .. 2i+7`` either way. A 3-channel stride-2 convolution uses
-    tensor cores poorly on a GPU; the rearranged one has 12 channels and stride 1. The kernel
+    tensor cores poorly on a GPU; the rearranged one has 12 channels (16 with zero ones, the multiple
+    of 8 that cuDNN's tensor-core kernels read, so that it does not pad the input itself, a full pass
+    over it) and stride 1. The kernel
     parameter keeps its 7x7 shape, so checkpoints and imported weights do not depend on the form.
     Vmapped over seeds it runs one plain convolution per seed, as ``make_conv`` does.
     """
@@ -169,6 +171,10 @@ def space_to_depth_conv7x7s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
     x = x.reshape(b, hb, 2, wb, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, 4 * c)
     k = jnp.pad(kernel, ((0, 1), (0, 1), (0, 0), (0, 0)))
     k = k.reshape(4, 2, 4, 2, c, f).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, f)
+    extra = -(4 * c) % 8  # zero channels up to a multiple of 8 (12 -> 16 for RGB), as cuDNN's
+    if extra:  # tensor-core kernels take them; it would otherwise pad the input itself every step
+        x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, extra)))
+        k = jnp.pad(k, ((0, 0), (0, 0), (0, extra), (0, 0)))
     return seed_conv.conv_general_dilated(
         x, k, (1, 1), ((0, 0), (0, 0)), dimension_numbers=("NHWC", "HWIO", "NHWC")
     )
