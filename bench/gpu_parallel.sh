@@ -26,7 +26,8 @@
 # variants: one-seed rows of the same step (timed, then 3 traced steps) for the ways the convolutions
 #        can run: 1x1 convolutions as matrix products or cuDNN convolutions (WAVELET_JAX_POINTWISE),
 #        ResNet18's conv1 as one 7x7/2 convolution or space to depth (model.stem), the EfficientNet's
-#        depthwise convolutions as cuDNN's or shift-and-add (model.depthwise), frozen BatchNorm, and
+#        depthwise convolutions as cuDNN's or shift-and-add (model.depthwise), frozen BatchNorm, the
+#        parameters as one flat vector (flat_params; the *_flat rows), and
 #        without XLA's command buffers (their trace names every fusion). The matrix-product rows run
 #        with XLA's Triton GEMM fusion off (--xla_gpu_enable_triton_gemm=false; with it on, jax 0.11.2's
 #        XLA aborts compiling them on an H100, docs/benchmarks.md); conv_nt is the default step with it
@@ -111,6 +112,9 @@ train_variants() {  # the training-step variants: the one list of their names an
   train_variant dot_s2d dot model.stem=space_to_depth "$NT"
   train_variant dot_s2d_shift dot model.stem=space_to_depth,model.depthwise=shift "$NT"
   train_variant dot_s2d_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn "$NT"
+  # the parameters as one flat vector per seed (config.flat_params, wavelet_jax/train/flat.py)
+  train_variant dot_s2d_flat dot model.stem=space_to_depth,flat_params=True "$NT"
+  train_variant dot_s2d_flat_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn,flat_params=True "$NT"
   train_variant dot_s2d_no_cmdbuf dot model.stem=space_to_depth "$NT --xla_gpu_enable_command_buffer="
   # XLA's own command buffers, without the +CONVOLUTION that train_throughput.py adds (wavelet_jax/xla_flags.py)
   train_variant conv_graphs_without_convs conv "" "$NO_CONV_GRAPHS"
