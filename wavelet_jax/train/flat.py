@@ -159,9 +159,9 @@ def as_tree(params):
     return params.tree() if isinstance(params, FlatParams) else params
 
 
-def adamw_from_config(config: ml_collections.ConfigDict) -> tuple[optax.GradientTransformation, float]:
+def adamw_from_config(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
     """The config's AdamW (paper: lr 1e-4, weight decay 1e-4) with its warm-up and cosine decay,
-    and the global-norm clip to apply before it (0: none)."""
+    after the global-norm clip of ``optim.grad_clip`` (0: none)."""
     o = config.optim
     steps = int(config.num_steps)
     warmup = int(o.get("warmup_steps", 0))
@@ -172,7 +172,8 @@ def adamw_from_config(config: ml_collections.ConfigDict) -> tuple[optax.Gradient
     else:
         lr = o.lr
     adamw = optax.adamw(lr, b1=o.get("b1", 0.9), b2=o.get("b2", 0.999), eps=o.get("eps", 1e-8), weight_decay=o.weight_decay)
-    return adamw, float(o.get("grad_clip", 0.0) or 0.0)
+    clip = float(o.get("grad_clip", 0.0) or 0.0)
+    return optax.chain(optax.clip_by_global_norm(clip), adamw) if clip > 0 else adamw
 
 
 def _in_segments(n: int, segments) -> jax.Array:
@@ -191,24 +192,17 @@ def make_flat_optimizer(config: ml_collections.ConfigDict, layout: FlatLayout, t
     Leaves marked False in ``trainable`` (frozen BatchNorm, attention key biases) get exactly zero
     updates, and their gradients neither enter the clipping norm nor change the moments of the
     others: their entries of the update are zeroed after AdamW, whose arithmetic is elementwise."""
-    adamw, clip = adamw_from_config(config)
+    tx = adamw_from_config(config)
     frozen = layout.segments(trainable)
+    if not frozen:
+        return tx
     n = layout.size
 
-    def init(params):
-        return adamw.init(params)
-
     def update(grads, state, params=None):
-        if frozen:
-            keep = ~_in_segments(n, frozen)
-            grads = jnp.where(keep, grads, 0.0)
-        if clip > 0:
-            # optax.clip_by_global_norm over the trainable entries (the frozen ones are zero here).
-            norm = jnp.sqrt(jnp.sum(jnp.square(grads)))
-            grads = jnp.where(norm < clip, grads, grads / jnp.where(norm < clip, 1.0, norm) * clip)
-        updates, state = adamw.update(grads, state, params)
-        if frozen:
-            updates = jnp.where(keep, updates, 0.0)
-        return updates, state
+        # Frozen gradients zeroed before the clip (its norm is then the trainable entries'), frozen
+        # updates zeroed after AdamW (whose weight decay would move them).
+        keep = ~_in_segments(n, frozen)
+        updates, state = tx.update(jnp.where(keep, grads, 0.0), state, params)
+        return jnp.where(keep, updates, 0.0), state
 
-    return optax.GradientTransformation(init, update)
+    return optax.GradientTransformation(tx.init, update)

@@ -68,9 +68,7 @@ def make_optimizer(config: ml_collections.ConfigDict, trainable, params) -> opta
     the tree."""
     if uses_flat_params(config):
         return make_flat_optimizer(config, FlatLayout.of(params), trainable)
-    tx, clip = adamw_from_config(config)
-    if clip > 0:
-        tx = optax.chain(optax.clip_by_global_norm(clip), tx)
+    tx = adamw_from_config(config)
     labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable)
     # optax.flatten runs the update on one concatenated vector: the same arithmetic per element,
     # far fewer kernels to compile (one per transformation instead of one per parameter leaf).
