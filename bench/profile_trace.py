@@ -113,7 +113,7 @@ def kernel_index(hlo: dict) -> dict:
 
 def library_kind(kernel: str) -> str | None:
     """What a library kernel does, from its name (``None`` for a name that says nothing known)."""
-    low = kernel.lower()
+    low = kernel.lower().replace("convert", "")  # XLA's conversion kernels are no convolutions
     for word, kind in _LIBRARY_KERNELS:
         if word in low:
             return kind

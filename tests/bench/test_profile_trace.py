@@ -170,6 +170,7 @@ def test_kernels_inside_a_command_buffer_count_for_the_instruction_they_are_name
         _x(1, 7, 150, 200, "sm90_xmma_wgrad_implicit_gemm_bf16bf16", cb),
         _x(1, 7, 350, 20, "sm90_xmma_gemm_bf16bf16_tn", cb),
         _x(1, 7, 370, 30, "a_kernel_of_no_known_kind", cb),
+        _x(1, 7, 400, 0, "wrapped_convert_kernel", cb),  # not a convolution for the "conv" in its name
         _x(1, 7, 400, 40, "gemm_kernel", "gemm_fusion"),  # outside a command buffer: its own op as before
     ]
     _write_trace(tmp_path / "t.trace.json.gz", events)
@@ -180,6 +181,7 @@ def test_kernels_inside_a_command_buffer_count_for_the_instruction_they_are_name
     assert ops["sm90_xmma_wgrad_implicit_gemm_bf16bf16"]["category"] == "kernel:convolution filter gradient"
     assert ops["sm90_xmma_gemm_bf16bf16_tn"]["category"] == "kernel:matrix product"
     assert ops["a_kernel_of_no_known_kind"]["category"] == "unmapped"
+    assert ops["wrapped_convert_kernel"]["category"] == "unmapped"
     assert cb not in ops
     assert s["events_by_kernel_name"] == 2
     assert s["gaps"]["gaps"] == 0
