@@ -32,7 +32,8 @@
 #        with XLA's Triton GEMM fusion off (--xla_gpu_enable_triton_gemm=false; with it on, jax 0.11.2's
 #        XLA aborts compiling them on an H100, docs/benchmarks.md); conv_nt is the default step with it
 #        off too, to compare with; earlier_forms runs GroupNorm and the max-pool in their earlier forms
-#        (WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window; wavelet_jax/models/trunk_ops.py), s2d the
+#        (WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window; wavelet_jax/models/trunk_ops.py),
+#        dot_s2d_flat_gn_sums GroupNorm differentiated by JAX (WAVELET_JAX_GROUPNORM=sums), s2d the
 #        default step with conv1 as space to depth; the *_graphs_without_convs rows leave the cuDNN
 #        convolutions outside XLA's command buffers (XLA's default; train_throughput.py otherwise adds
 #        --xla_gpu_enable_command_buffer=+CONVOLUTION, wavelet_jax/xla_flags.py). The rows compile side by side and wait for each other
@@ -95,7 +96,7 @@ sim_variants() {  # the simulation variants: the one list of their names and set
 train_variant() {  # name pointwise-mode model-variant xla-flags [groupnorm/maxpool]: a one-seed train row (phase variants)
   [ -n "${REGISTER:-}" ] && { TRAIN_NAMES+=" $1"; return 0; }
   selected "$1" || return 0
-  local forms=${5:-sums/slices}
+  local forms=${5:-vjp/slices}
   local flags="${XLA_FLAGS:-}${4:+ $4}" vars=(WAVELET_JAX_POINTWISE="$2" WAVELET_JAX_GROUPNORM="${forms%/*}" WAVELET_JAX_MAXPOOL="${forms#*/}")
   flags=${flags# }
   [ -n "$flags" ] && vars+=(XLA_FLAGS="$flags")
@@ -115,6 +116,8 @@ train_variants() {  # the training-step variants: the one list of their names an
   # the parameters as one flat vector per seed (config.flat_params, wavelet_jax/train/flat.py)
   train_variant dot_s2d_flat dot model.stem=space_to_depth,flat_params=True "$NT"
   train_variant dot_s2d_flat_frozen_bn dot model.stem=space_to_depth,model.norm=frozen_bn,flat_params=True "$NT"
+  # GroupNorm differentiated by JAX (WAVELET_JAX_GROUPNORM=sums; the default vjp has its gradient written out)
+  train_variant dot_s2d_flat_gn_sums dot model.stem=space_to_depth,flat_params=True "$NT" sums/slices
   train_variant dot_s2d_no_cmdbuf dot model.stem=space_to_depth "$NT --xla_gpu_enable_command_buffer="
   # XLA's own command buffers, without the +CONVOLUTION that train_throughput.py adds (wavelet_jax/xla_flags.py)
   train_variant conv_graphs_without_convs conv "" "$NO_CONV_GRAPHS"

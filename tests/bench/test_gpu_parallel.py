@@ -79,7 +79,7 @@ def test_variants_phase_runs_the_matrix_product_rows_without_triton_gemm(tmp_pat
     (shim / "python").chmod(0o755)
     rows = tmp_path / "rows"
     rows.mkdir()
-    env = dict(os.environ, OUT=str(tmp_path / "out"), ROWS=str(rows), TRAIN_VARIANTS="conv,earlier_forms,dot_s2d,dot_s2d_no_cmdbuf,conv_graphs_without_convs,dot_s2d_flat_frozen_bn",
+    env = dict(os.environ, OUT=str(tmp_path / "out"), ROWS=str(rows), TRAIN_VARIANTS="conv,earlier_forms,dot_s2d,dot_s2d_no_cmdbuf,conv_graphs_without_convs,dot_s2d_flat_frozen_bn,dot_s2d_flat_gn_sums",
                PATH=str(shim) + os.pathsep + os.environ.get("PATH", ""))
     for k in ("XLA_FLAGS", "BENCH_TIMING_LOCK"):
         env.pop(k, None)
@@ -88,9 +88,10 @@ def test_variants_phase_runs_the_matrix_product_rows_without_triton_gemm(tmp_pat
     assert r.returncode == 0, (r.stdout, r.stderr)
     got = {p.stem.removeprefix("train_throughput_gpu_parallel_variant_"): p.read_text().splitlines()
            for p in rows.glob("*.txt")}
-    assert sorted(got) == ["conv", "conv_graphs_without_convs", "dot_s2d", "dot_s2d_flat_frozen_bn", "dot_s2d_no_cmdbuf", "earlier_forms"]
-    assert all(lines[4] == "READY=6" for lines in got.values())  # each row waits for the 6 chosen
-    assert got["conv"][3] == "FORMS=sums/slices" and got["earlier_forms"][3] == "FORMS=flax/window"
+    assert sorted(got) == ["conv", "conv_graphs_without_convs", "dot_s2d", "dot_s2d_flat_frozen_bn", "dot_s2d_flat_gn_sums", "dot_s2d_no_cmdbuf",
+                           "earlier_forms"]
+    assert all(lines[4] == "READY=7" for lines in got.values())  # each row waits for the 7 chosen
+    assert got["conv"][3] == "FORMS=vjp/slices" and got["earlier_forms"][3] == "FORMS=flax/window"
     assert got["conv"][:2] == ["XLA_FLAGS=<unset>", "POINTWISE=conv"]  # the default step (train_throughput adds its flags)
     assert got["conv_graphs_without_convs"][0] == "XLA_FLAGS=--xla_gpu_enable_command_buffer=-CONVOLUTION"
     assert got["dot_s2d"][:2] == ["XLA_FLAGS=--xla_gpu_enable_triton_gemm=false", "POINTWISE=dot"]
@@ -100,3 +101,5 @@ def test_variants_phase_runs_the_matrix_product_rows_without_triton_gemm(tmp_pat
     assert "--seeds 1 --profile 3" in got["dot_s2d"][2]
     assert got["dot_s2d_flat_frozen_bn"][:2] == ["XLA_FLAGS=--xla_gpu_enable_triton_gemm=false", "POINTWISE=dot"]
     assert "--variant model.stem=space_to_depth,model.norm=frozen_bn,flat_params=True" in got["dot_s2d_flat_frozen_bn"][2]
+    assert got["dot_s2d_flat_gn_sums"][3] == "FORMS=sums/slices"
+    assert "--variant model.stem=space_to_depth,flat_params=True" in got["dot_s2d_flat_gn_sums"][2]

@@ -59,14 +59,45 @@ def test_group_norm_matches_flax_values_and_gradients(shape, groups):
     def sums_form(x, s, b):
         return trunk_ops.group_norm(x, s, b, groups, 1e-5, jnp.float32)
 
+    def vjp_form(x, s, b):
+        return trunk_ops.group_norm_vjp(x, s, b, groups, 1e-5, jnp.float32)
+
     want, want_vjp = jax.vjp(flax_form, x, scale, bias)
-    got, got_vjp = jax.vjp(sums_form, x, scale, bias)
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     ct = jax.random.normal(jax.random.key(3), shape)
-    for g, w in zip(got_vjp(ct), want_vjp(ct)):
-        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ValueError, match="5 groups do not divide"):
-        trunk_ops.group_norm(x, scale, bias, 5, 1e-5, jnp.float32)
+    for form in (sums_form, vjp_form):
+        got, got_vjp = jax.vjp(form, x, scale, bias)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+        for g, w in zip(got_vjp(ct), want_vjp(ct)):
+            np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+    # The written gradient is sums' own derivative, and its forward is sums' forward exactly.
+    np.testing.assert_array_equal(vjp_form(x, scale, bias), sums_form(x, scale, bias))
+    for g, w in zip(jax.vjp(vjp_form, x, scale, bias)[1](ct), jax.vjp(sums_form, x, scale, bias)[1](ct)):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+    for fn in (trunk_ops.group_norm, trunk_ops.group_norm_vjp):
+        with pytest.raises(ValueError, match="5 groups do not divide"):
+            fn(x, scale, bias, 5, 1e-5, jnp.float32)
+
+
+def test_group_norm_vjp_in_bfloat16_vmapped_and_with_a_constant_group():
+    """The seeds' vmap and the training step's bfloat16 maps; a constant group (variance clipped
+    at 0) passes only the mean's gradient, as JAX's derivative of the sums form does."""
+    x = jax.random.normal(jax.random.key(6), (2, 3, 5, 7, 8))
+    x = x.at[:, 0, ..., :2].set(0.25)  # sample 0's first group of 2 channels is constant
+    scale = jax.random.normal(jax.random.key(7), (2, 8))
+    bias = jax.random.normal(jax.random.key(8), (2, 8))
+    ct = jax.random.normal(jax.random.key(9), x.shape)
+
+    def grads(fn, dtype):
+        def one(x, s, b, c):
+            return jax.vjp(lambda *a: fn(*a, 4, 1e-5, dtype), x.astype(dtype), s, b)[1](c.astype(dtype))
+        return jax.jit(jax.vmap(one))(x, scale, bias, ct)
+
+    for dtype, tol in ((jnp.float32, 1e-4), (jnp.bfloat16, 3e-2)):
+        got, want = grads(trunk_ops.group_norm_vjp, dtype), grads(trunk_ops.group_norm, dtype)
+        assert got[0].dtype == dtype and got[1].dtype == jnp.float32
+        for g, w in zip(got, want):
+            scale_of = float(np.max(np.abs(np.asarray(w, np.float32))))
+            np.testing.assert_allclose(np.asarray(g, np.float32), np.asarray(w, np.float32), rtol=tol, atol=tol * scale_of)
 
 
 def test_resnet_forms_share_parameters_and_agree(monkeypatch):
@@ -83,13 +114,14 @@ def test_resnet_forms_share_parameters_and_agree(monkeypatch):
         return variables, jax.value_and_grad(loss)(variables["params"])
 
     base_vars, (base_loss, base_grads) = run("flax", "window")
-    vars_, (loss, grads) = run("sums", "slices")
-    assert jax.tree.structure(vars_) == jax.tree.structure(base_vars)
-    for a, b in zip(jax.tree.leaves(vars_), jax.tree.leaves(base_vars)):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_allclose(loss, base_loss, rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(base_grads)):  # float32 rounding, to scale
-        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(np.max(np.abs(b))))
+    for norm_form in ("sums", "vjp"):
+        vars_, (loss, grads) = run(norm_form, "slices")
+        assert jax.tree.structure(vars_) == jax.tree.structure(base_vars)
+        for a, b in zip(jax.tree.leaves(vars_), jax.tree.leaves(base_vars)):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(loss, base_loss, rtol=1e-5)
+        for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(base_grads)):  # float32 rounding, to scale
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(np.max(np.abs(b))))
     monkeypatch.setenv(trunk_ops.MAXPOOL_ENV_VAR, "avg")
     with pytest.raises(ValueError, match="WAVELET_JAX_MAXPOOL='avg' is not supported"):
         model.init(jax.random.key(5), x)

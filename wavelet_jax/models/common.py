@@ -101,8 +101,11 @@ def group_count(channels: int, max_groups: int = 32) -> int:
 def make_norm(norm: str, channels: int, dtype: Any, name: str) -> nn.Module:
     """A norm layer over the last axis of an NHWC tensor with ``channels`` channels."""
     if norm == "group":
-        if trunk_ops.groupnorm_mode() == "sums":
-            return trunk_ops.GroupNorm(num_groups=group_count(channels), epsilon=NORM_EPS, dtype=dtype, name=name)
+        mode = trunk_ops.groupnorm_mode()
+        if mode in ("sums", "vjp"):
+            return trunk_ops.GroupNorm(
+                num_groups=group_count(channels), epsilon=NORM_EPS, dtype=dtype, name=name, written_gradient=mode == "vjp"
+            )
         return nn.GroupNorm(
             num_groups=group_count(channels), epsilon=NORM_EPS, dtype=dtype, param_dtype=jnp.float32, name=name
         )

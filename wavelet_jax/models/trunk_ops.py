@@ -3,21 +3,29 @@
 At the paper's 480x640 the trunk's norms, activations and pooling read and write every
 full-resolution feature map several times a step, forward and backward; on a GPU those passes and
 the gaps between kernels, not the convolutions' arithmetic, take most of the training step
-(``docs/benchmarks.md``, Training step). Each layer here has two forms that compute the same
+(``docs/benchmarks.md``, Training step). Each layer here has several forms that compute the same
 function with the same parameters, so checkpoints and imported weights do not depend on the choice:
 
 ``WAVELET_JAX_GROUPNORM`` (read when a step is traced):
 
-* ``sums`` (default): ``group_norm`` below. Per-channel sums of ``x`` and ``x**2`` over the pixels
+* ``vjp`` (default): ``group_norm_vjp`` below: the ``sums`` forward with its gradient written
+  out: one pass over the map for the per-sample, per-channel sums of ``dy`` and
+  ``dy * (x - mean)`` (from which the input, scale and bias gradients all follow on ``[B, C]``
+  arrays) and one element-wise pass for ``dx``. JAX's derivative of ``sums`` also reduces ``dy``
+  and ``dy * x_hat`` over the batch for the bias and scale gradients, reductions of another
+  shape that ran as kernels of their own beside the per-sample ones in the H100 trace. On one H100 this took the fast
+  480x640 training step from 16.12-17.04 to 15.82-15.92 ms (``docs/benchmarks.md``, Training
+  step, runs 16 and 17).
+* ``sums``: ``group_norm`` below. Per-channel sums of ``x`` and ``x**2`` over the pixels
   (a reduction whose kept axis, the channels, is the contiguous one), then the tiny ``[B, C]`` sums
-  added up per group. Its gradient has the same shape: per-channel sums over the pixels and one
-  element-wise pass.
+  added up per group, differentiated by JAX.
 * ``flax``: ``flax.linen.GroupNorm``, whose statistics reduce the ``[B, H, W, G, C/G]`` view over
   ``H, W`` and ``C/G`` at once, a reduction whose kept axes (``B`` and ``G``) interleave with the
   reduced ones.
 
-Both use Flax's arithmetic (float32 statistics, ``var = E[x^2] - E[x]^2`` clipped at 0); only the
-order of the sums differs, so the outputs agree to float32 rounding.
+All use Flax's arithmetic (float32 statistics, ``var = E[x^2] - E[x]^2`` clipped at 0); only the
+order of the sums differs, so the outputs and gradients agree to float32 rounding (``vjp`` and
+``sums`` have the same forward, bit for bit).
 
 ``WAVELET_JAX_MAXPOOL`` (read when a step is traced):
 
@@ -30,8 +38,9 @@ order of the sums differs, so the outputs agree to float32 rounding.
 * ``window``: ``flax.linen.max_pool`` (XLA's reduce-window; its gradient is XLA's
   select-and-scatter, one of the step's heaviest kernels on a GPU at 480x640).
 
-On one H100 the defaults took the Wavelet Policy's one-seed training step (480x640, batch 32,
-bfloat16) from 30.75 to 29.31 ms (``docs/benchmarks.md``, Training step, run 9). Setting
+On one H100 the ``sums`` and ``slices`` forms took the Wavelet Policy's one-seed training step
+(480x640, batch 32, bfloat16) from 30.75 to 29.31 ms (``docs/benchmarks.md``, Training step,
+run 9). Setting
 ``WAVELET_JAX_GROUPNORM=flax WAVELET_JAX_MAXPOOL=window`` gives the earlier program back (the
 numbers of runs made before these forms existed).
 """
@@ -56,20 +65,21 @@ __all__ = [
     "MAXPOOL_MODES",
     "GroupNorm",
     "group_norm",
+    "group_norm_vjp",
     "groupnorm_mode",
     "max_pool_3x3s2",
     "maxpool_mode",
     "trunk_max_pool",
 ]
 
-GROUPNORM_MODES = ("sums", "flax")  # the first is the default
+GROUPNORM_MODES = ("vjp", "sums", "flax")  # the first is the default
 GROUPNORM_ENV_VAR = "WAVELET_JAX_GROUPNORM"
 MAXPOOL_MODES = ("slices", "window")  # the first is the default
 MAXPOOL_ENV_VAR = "WAVELET_JAX_MAXPOOL"
 
 
 def groupnorm_mode() -> str:
-    """How GroupNorm runs: ``$WAVELET_JAX_GROUPNORM``, default ``sums``."""
+    """How GroupNorm runs: ``$WAVELET_JAX_GROUPNORM``, default ``vjp``."""
     return env_mode(GROUPNORM_ENV_VAR, GROUPNORM_MODES)
 
 
@@ -85,38 +95,102 @@ def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps
     ``(x - mean) * rsqrt(var + eps) * scale + bias``, the result cast to ``dtype``), with the
     statistics summed per channel over the pixels first and per group second.
     """
-    b, c = x.shape[0], x.shape[-1]
+    return _normalise(x, scale, bias, groups, eps, dtype)[0]
+
+
+def _normalise(x, scale, bias, groups, eps, dtype):
+    """``group_norm``'s output and the statistics it used (``_group_stats``)."""
+    xf = x.astype(jnp.float32)
+    mean, rstd, varies = _group_stats(xf, groups, eps)
+    shape = (x.shape[0],) + (1,) * (x.ndim - 2) + (x.shape[-1],)
+    mul = rstd * scale.astype(jnp.float32)
+    y = (xf - mean.reshape(shape)) * mul.reshape(shape) + bias.astype(jnp.float32)
+    return y.astype(dtype), (mean, rstd, varies)
+
+
+def _group_stats(xf: jax.Array, groups: int, eps: float):
+    """Per-sample group statistics of ``xf [B, ..., C]`` (float32): ``mean``, ``rstd`` ``[B, C]`` (each
+    channel given its group's value) and ``varies [B, C]``: whether the variance was above the
+    clip at 0 (where it is not, the variance is a constant and passes no gradient)."""
+    b, c = xf.shape[0], xf.shape[-1]
     if c % groups:
         raise ValueError(f"group_norm: {groups} groups do not divide {c} channels")
     size = c // groups
-    pixel_axes = tuple(range(1, x.ndim - 1))
-    xf = x.astype(jnp.float32)
-    count = math.prod(x.shape[1:-1]) * size
+    pixel_axes = tuple(range(1, xf.ndim - 1))
+    count = math.prod(xf.shape[1:-1]) * size
     s1 = jnp.sum(xf, axis=pixel_axes).reshape(b, groups, size).sum(-1)
     s2 = jnp.sum(xf * xf, axis=pixel_axes).reshape(b, groups, size).sum(-1)
     mean = s1 / count
-    var = jnp.maximum(0.0, s2 / count - mean * mean)
-    mul = jnp.repeat(lax.rsqrt(var + eps), size, axis=-1) * scale.astype(jnp.float32)
-    shape = (b,) + (1,) * len(pixel_axes) + (c,)
-    y = (xf - jnp.repeat(mean, size, axis=-1).reshape(shape)) * mul.reshape(shape) + bias.astype(jnp.float32)
-    return y.astype(dtype)
+    raw = s2 / count - mean * mean
+    rstd = lax.rsqrt(jnp.maximum(0.0, raw) + eps)
+    per_channel = lambda a: jnp.repeat(a, size, axis=-1)  # noqa: E731
+    return per_channel(mean), per_channel(rstd), per_channel(raw > 0.0)
+
+
+def group_norm_vjp(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float, dtype: Any) -> jax.Array:
+    """``group_norm`` with its gradient written out (the ``vjp`` form, module docstring): the same
+    forward; the gradient equals JAX's derivative of ``group_norm`` up to float32 rounding."""
+    return _group_norm_vjp_for(groups, float(eps), jnp.dtype(dtype))(x, scale, bias)
+
+
+@functools.lru_cache(maxsize=None)
+def _group_norm_vjp_for(groups: int, eps: float, dtype):
+    def forward(x, scale, bias):
+        y, (mean, rstd, varies) = _normalise(x, scale, bias, groups, eps, dtype)
+        return y, (x, scale, bias, mean, rstd, varies)
+
+    @jax.custom_vjp
+    def norm(x, scale, bias):
+        return forward(x, scale, bias)[0]
+
+    def backward(res, ct):
+        x, scale, bias, mean, rstd, varies = res
+        b, c = x.shape[0], x.shape[-1]
+        size = c // groups
+        pixel_axes = tuple(range(1, x.ndim - 1))
+        count = math.prod(x.shape[1:-1]) * size
+        shape = (b,) + (1,) * len(pixel_axes) + (c,)
+        g = ct.astype(jnp.float32)
+        centred = x.astype(jnp.float32) - mean.reshape(shape)
+        # The one pass over the map: per sample and channel, sum(dy) and sum(dy * (x - mean)).
+        sum_g = jnp.sum(g, axis=pixel_axes)
+        sum_gc = jnp.sum(g * centred, axis=pixel_axes)
+        sum_gxhat = rstd * sum_gc  # sum(dy * x_hat)
+        sf = scale.astype(jnp.float32)
+        group_mean = lambda a: jnp.repeat(a.reshape(b, groups, size).sum(-1) / count, size, axis=-1)  # noqa: E731
+        m1 = group_mean(sf * sum_g)  # mean over the group of d x_hat
+        m2 = jnp.where(varies, group_mean(sf * sum_gxhat), 0.0)  # mean of d x_hat * x_hat
+        # dx = rstd * (d x_hat - m1 - x_hat * m2), d x_hat = dy * scale, x_hat = (x - mean) * rstd.
+        k1 = (rstd * sf).reshape(shape)
+        k2 = (rstd * rstd * m2).reshape(shape)
+        k3 = (rstd * m1).reshape(shape)
+        dx = (k1 * g - k2 * centred - k3).astype(x.dtype)
+        dscale = jnp.sum(sum_gxhat, axis=0).astype(scale.dtype)
+        dbias = jnp.sum(sum_g, axis=0).astype(bias.dtype)
+        return dx, dscale, dbias
+
+    norm.defvjp(forward, backward)
+    return norm
 
 
 class GroupNorm(nn.Module):
-    """``group_norm`` as a layer with ``flax.linen.GroupNorm``'s parameters (``scale``, ``bias`` ``[C]``,
-    initialised to ones and zeros), so a parameter tree fits either form."""
+    """``group_norm`` (``written_gradient``: ``group_norm_vjp``) as a layer with
+    ``flax.linen.GroupNorm``'s parameters (``scale``, ``bias`` ``[C]``, initialised to ones and
+    zeros), so a parameter tree fits every form."""
 
     num_groups: int
     epsilon: float
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    written_gradient: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         channels = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (channels,), self.param_dtype)
         bias = self.param("bias", nn.initializers.zeros, (channels,), self.param_dtype)
-        return group_norm(x, scale, bias, self.num_groups, self.epsilon, self.dtype)
+        fn = group_norm_vjp if self.written_gradient else group_norm
+        return fn(x, scale, bias, self.num_groups, self.epsilon, self.dtype)
 
 
 def _pool_geometry(h: int, w: int) -> tuple[int, int]:
