@@ -98,11 +98,22 @@ def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps
     return _normalise(x, scale, bias, groups, eps, dtype)[0]
 
 
+def _layout(x: jax.Array, groups: int):
+    """``x [B, ..., C]``'s GroupNorm geometry: channels per group, the pixel axes, the elements
+    per group, and the shape that broadcasts a ``[B, C]`` array over the pixels."""
+    c = x.shape[-1]
+    if c % groups:
+        raise ValueError(f"group_norm: {groups} groups do not divide {c} channels")
+    size = c // groups
+    pixel_axes = tuple(range(1, x.ndim - 1))
+    return size, pixel_axes, math.prod(x.shape[1:-1]) * size, (x.shape[0],) + (1,) * len(pixel_axes) + (c,)
+
+
 def _normalise(x, scale, bias, groups, eps, dtype):
     """``group_norm``'s output and the statistics it used (``_group_stats``)."""
     xf = x.astype(jnp.float32)
     mean, rstd, varies = _group_stats(xf, groups, eps)
-    shape = (x.shape[0],) + (1,) * (x.ndim - 2) + (x.shape[-1],)
+    shape = _layout(x, groups)[3]
     mul = rstd * scale.astype(jnp.float32)
     y = (xf - mean.reshape(shape)) * mul.reshape(shape) + bias.astype(jnp.float32)
     return y.astype(dtype), (mean, rstd, varies)
@@ -112,12 +123,8 @@ def _group_stats(xf: jax.Array, groups: int, eps: float):
     """Per-sample group statistics of ``xf [B, ..., C]`` (float32): ``mean``, ``rstd`` ``[B, C]`` (each
     channel given its group's value) and ``varies [B, C]``: whether the variance was above the
     clip at 0 (where it is not, the variance is a constant and passes no gradient)."""
-    b, c = xf.shape[0], xf.shape[-1]
-    if c % groups:
-        raise ValueError(f"group_norm: {groups} groups do not divide {c} channels")
-    size = c // groups
-    pixel_axes = tuple(range(1, xf.ndim - 1))
-    count = math.prod(xf.shape[1:-1]) * size
+    b = xf.shape[0]
+    size, pixel_axes, count, _ = _layout(xf, groups)
     s1 = jnp.sum(xf, axis=pixel_axes).reshape(b, groups, size).sum(-1)
     s2 = jnp.sum(xf * xf, axis=pixel_axes).reshape(b, groups, size).sum(-1)
     mean = s1 / count
@@ -144,12 +151,9 @@ def _group_norm_vjp_for(groups: int, eps: float, dtype):
         return forward(x, scale, bias)[0]
 
     def backward(res, ct):
-        x, scale, bias, mean, rstd, varies = res
-        b, c = x.shape[0], x.shape[-1]
-        size = c // groups
-        pixel_axes = tuple(range(1, x.ndim - 1))
-        count = math.prod(x.shape[1:-1]) * size
-        shape = (b,) + (1,) * len(pixel_axes) + (c,)
+        x, scale, bias, mean, rstd, varies = res  # bias for its dtype only
+        b = x.shape[0]
+        size, pixel_axes, count, shape = _layout(x, groups)
         g = ct.astype(jnp.float32)
         centred = x.astype(jnp.float32) - mean.reshape(shape)
         # The one pass over the map: per sample and channel, sum(dy) and sum(dy * (x - mean)).
