@@ -35,6 +35,8 @@ from bench.common import machine, seed_stacked_train_setup, time_fn, timing_turn
 from bench.profile_trace import format_summary, profile_calls
 from wavelet_jax.cli import hw_type
 
+RING = 10  # rows of the step's metrics ring (train.py's has config.log_every)
+
 
 def step_flops(program) -> float | None:
     """XLA's count of floating-point operations in one call of ``program`` (a lowered step: the
@@ -124,6 +126,7 @@ def main(argv=None) -> int:
     from configs import common
     from wavelet_jax.models.xla import compile_options
     from wavelet_jax.train.sharding import make_layout, over_seeds
+    from wavelet_jax.train.state import metrics_ring, with_metrics_ring
 
     h, w = args.image
     cams = tuple(args.cameras.split(","))
@@ -136,14 +139,17 @@ def main(argv=None) -> int:
         config.batch_size = args.batch
         one_step, state, batch = seed_stacked_train_setup(config, num_seeds, args.batch, args.backgrounds)
         layout = make_layout(num_seeds, args.batch, "data")  # one device: no sharding
-        step = jax.jit(over_seeds(one_step, layout), donate_argnums=0, compiler_options=compile_options())
-        return jax.device_put(state), jax.device_put(batch), step
+        seeds_step = over_seeds(one_step, layout)
+        # The metrics go to a donated ring on the device, as in train.py's loop (RING rows).
+        ring = metrics_ring(seeds_step, RING, state, batch)
+        step = jax.jit(with_metrics_ring(seeds_step, RING), donate_argnums=(0, 1), compiler_options=compile_options())
+        return jax.device_put(state), jax.device_put(ring), jax.device_put(batch), step
 
     def measure(dtype: str, num_seeds: int) -> dict:
         t0 = time.perf_counter()
-        state, batch, step = setup(dtype, num_seeds)
+        state, ring, batch, step = setup(dtype, num_seeds)
         t1 = time.perf_counter()
-        lowered = step.lower(state, batch)
+        lowered = step.lower(state, ring, batch)
         if args.count_only:
             flops = step_flops(lowered)
             convs = conv_counts(lowered)
@@ -161,23 +167,22 @@ def main(argv=None) -> int:
             with gzip.open(os.path.join(args.dump_hlo, f"{dtype}_seeds{num_seeds}.hlo.txt.gz"), "wt") as f:
                 f.write(hlo_text)
         tqdm.write(f"{dtype} x{num_seeds} seeds: set-up {t1 - t0:.1f} s, compile {t2 - t1:.1f} s")
-        holder = [state]
+        holder = [state, ring]
 
         call_s, dispatch = [], []
 
         def run():
             t_start = time.perf_counter()
-            holder[0], m = step(holder[0], batch)
+            holder[:] = step(*holder, batch)
             call_s.append(time.perf_counter() - t_start)  # until the call returned: the host's launches
-            jax.block_until_ready(m["loss"])
+            jax.block_until_ready(holder[1]["loss"])
 
         def run_pipelined():  # K steps dispatched back to back, one wait: train.py's loop
-            m = None
             t_start = time.perf_counter()
             for _ in range(args.pipeline):
-                holder[0], m = step(holder[0], batch)
+                holder[:] = step(*holder, batch)
             dispatch.append(time.perf_counter() - t_start)  # the host's part: until the K-th call returned
-            jax.block_until_ready(m["loss"])
+            jax.block_until_ready(holder[1]["loss"])
 
         profile = pipelined = pipelined_profile = None
         with timing_turn(f"{dtype} x{num_seeds} seeds", args.timing_lock) as turn:  # the device runs only: no host-side counting

@@ -36,7 +36,8 @@ from wavelet_jax.train.config import ConfigError, check_config, config_fingerpri
 from wavelet_jax.train.metrics import MetricsWriter
 from wavelet_jax.train.pretrained import load_pretrained
 from wavelet_jax.train.sharding import make_layout, over_seeds, over_seeds_eval
-from wavelet_jax.train.state import create_train_state, make_eval_step, make_optimizer, make_train_step, update_best
+from wavelet_jax.train.state import (create_train_state, make_eval_step, make_optimizer, make_train_step, metrics_ring,
+                                      update_best, with_metrics_ring)
 
 __all__ = ["train_and_evaluate", "NonFiniteLossError", "ConfigError", "data_dir_of", "dataset_shortfall",
            "loader_kwargs", "write_config"]
@@ -249,6 +250,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     options = compile_options()
     seeds_step = over_seeds(make_train_step(pdef, tx, stats), layout)
+    # Each step's metrics stay on the device, in a ring of log_every rows that every flush reads.
+    log_every = max(1, int(config.log_every))
     if on_device:
         def step_fn(state, data_keys, arrays):
             bkeys = jax.vmap(lambda k, t: jax.random.fold_in(jax.random.wrap_key_data(k), t))(data_keys, state.step)
@@ -256,11 +259,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             batch = jax.lax.with_sharding_constraint(batch, layout.batch_tree(batch))
             return seeds_step(state, batch)
 
-        train_step = jax.jit(step_fn, in_shardings=(state_sharding, layout.state, layout.replicated),
-                             out_shardings=(state_sharding, None), donate_argnums=0, compiler_options=options)
+        ring = metrics_ring(step_fn, log_every, abstract_state, data_keys, arrays)
+        train_step = jax.jit(with_metrics_ring(step_fn, log_every),
+                             in_shardings=(state_sharding, layout.replicated, layout.state, layout.replicated),
+                             out_shardings=(state_sharding, layout.replicated), donate_argnums=(0, 1),
+                             compiler_options=options)
     else:
-        train_step = jax.jit(seeds_step, in_shardings=(state_sharding, layout.batch),
-                             out_shardings=(state_sharding, None), donate_argnums=0, compiler_options=options)
+        ring = metrics_ring(seeds_step, log_every, abstract_state, jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct((S,) + np.shape(x), np.asarray(x).dtype), example))
+        train_step = jax.jit(with_metrics_ring(seeds_step, log_every),
+                             in_shardings=(state_sharding, layout.replicated, layout.batch),
+                             out_shardings=(state_sharding, layout.replicated), donate_argnums=(0, 1),
+                             compiler_options=options)
+    ring = jax.device_put(ring, layout.replicated)
     eval_step = jax.jit(over_seeds_eval(make_eval_step(pdef, stats), layout), compiler_options=options)
     best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
 
@@ -271,7 +282,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if before_first_step is None and _compile_ahead(config):
         jobs = []
         if on_device:
-            jobs.append(("train", train_step, lambda: (abstract_state, data_keys, arrays)))
+            jobs.append(("train", train_step, lambda: (abstract_state, ring, data_keys, arrays)))
         if int(config.val_every) > 0:
             def val_args():
                 vb = next(iter(pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))))
@@ -297,7 +308,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     writer = MetricsWriter(workdir, start_step)
     num_steps = int(config.num_steps)
-    log_every = max(1, int(config.log_every))
     val_every = int(config.val_every)
     ckpt_every = int(config.checkpoint_every)
     eval_every = int(config.eval.every)
@@ -347,7 +357,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         timing["validation_s"] = timing.get("validation_s", 0.0) + dt
         return val
 
-    pending: list[tuple[int, Any]] = []
+    pending: list[int] = []  # steps whose metrics are in the ring, not yet read
     t_last, steps_last = time.time(), start_step
 
     def flush(step):
@@ -355,7 +365,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         nonlocal t_last, steps_last
         if not pending:
             return
-        rows = [(s, _host(m)) for s, m in pending]
+        host_ring = _host(ring)
+        rows = [(s, {k: v[(s - 1) % log_every] for k, v in host_ring.items()}) for s in pending]
         pending.clear()
         for s, m in rows:
             bad = ~np.isfinite(m["loss"])
@@ -391,20 +402,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     try:
         while step < num_steps:
             if ahead is not None and "train" in ahead.pending:  # it serves every later step too
-                (state, m), train_step = ahead.call("train", train_step, state, data_keys, arrays, timing=timing)
+                (state, ring), train_step = ahead.call("train", train_step, state, ring, data_keys, arrays,
+                                                       timing=timing)
             elif on_device:
-                state, m = train_step(state, data_keys, arrays)
+                state, ring = train_step(state, ring, data_keys, arrays)
             else:
-                state, m = train_step(state, layout.put_batch(next(data_iter)))
+                state, ring = train_step(state, ring, layout.put_batch(next(data_iter)))
             step += 1
             if step == start_step + 1:
-                jax.block_until_ready(m)
+                jax.block_until_ready(ring)
                 timing["first_step_s"] = time.time() - t_loop
                 if jax.process_index() == 0:
                     tqdm.write(f"first step (compile included): {timing['first_step_s']:.1f} s")
                 if on_first_step is not None:
                     on_first_step(timing["first_step_s"])
-            pending.append((step, m))
+            pending.append(step)
             pbar.update(1)
             stopped_early = step < num_steps and time.time() >= stop_at
             boundary = step == num_steps or stopped_early

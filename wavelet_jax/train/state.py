@@ -19,7 +19,7 @@ from wavelet_jax.flat import FlatLayout, FlatParams
 from wavelet_jax.policies import PolicyDef
 
 __all__ = ["TrainState", "adamw_from_config", "make_optimizer", "create_train_state", "normalize_batch",
-           "make_train_step", "make_eval_step", "update_best"]
+           "make_train_step", "with_metrics_ring", "metrics_ring", "make_eval_step", "update_best"]
 
 
 @flax.struct.dataclass
@@ -138,6 +138,27 @@ def make_train_step(pdef: PolicyDef, tx: optax.GradientTransformation, stats: No
         return state.replace(step=state.step + 1, params=state.params.replace(flat=p + updates), opt_state=opt_state), metrics
 
     return train_step
+
+
+def with_metrics_ring(step: Callable, size: int) -> Callable:
+    """``step(state, *args) -> (state, metrics)`` as ``(state, ring, *args) -> (state, ring)``: the
+    metrics of the step that makes ``state.step`` equal n go to row ``(n - 1) % size`` of ``ring``
+    (``metrics_ring``'s arrays). Jitted with both arguments donated, every output of a step lives in
+    an input's buffer, so XLA's GPU runtime replays the step's CUDA graphs as recorded; a fresh
+    output buffer per call makes it update them, which waits for the call before."""
+
+    def ringed(state, ring, *args):
+        state, metrics = step(state, *args)
+        slot = (jnp.ravel(state.step)[0] - 1) % size
+        return state, jax.tree.map(lambda r, m: jax.lax.dynamic_update_index_in_dim(r, m, slot, 0), ring, metrics)
+
+    return ringed
+
+
+def metrics_ring(step: Callable, size: int, *args) -> dict:
+    """Zeros ``[size, ...]`` for each metric of ``step(*args)`` (shapes only; nothing runs)."""
+    shapes = jax.eval_shape(step, *args)[1]
+    return jax.tree.map(lambda s: jnp.zeros((size,) + s.shape, s.dtype), shapes)
 
 
 def make_eval_step(pdef: PolicyDef, stats: NormStats) -> Callable:
