@@ -1,12 +1,14 @@
 """ResNet18 / EfficientNet-B0 backbones and torchvision weight import.
 
 Shapes and parameter counts use jax.eval_shape (nothing allocated). Variables for the weight tests
-come from numpy random numbers shaped by eval_shape, so no test pays for a full-size init. The
-parity tests against torchvision skip only when torchvision is absent.
+come from numpy random numbers shaped by eval_shape, so no test pays for a full-size init. Parity
+with torchvision is checked against its outputs committed in tests/fixtures (no torch needed); only
+reading a ``.pth`` needs torch.
 """
 
 from __future__ import annotations
 
+import json
 import re
 import sys
 
@@ -17,6 +19,7 @@ import optax
 import pytest
 from flax import traverse_util
 
+from tests.fixtures.make_torchvision_fixture import FIXTURE, SEEDS, SIZES, fixture_images, random_state
 from wavelet_jax.models import weights
 from wavelet_jax.models.common import (
     IMAGENET_MEAN,
@@ -415,76 +418,38 @@ def test_cli_convert_and_inspect(tmp_path, capsys, tiny_resnet_state):
 
 
 # ------------------------------------------------------------------------------------------------
-# Parity with torchvision (skipped only when torchvision is absent)
+# Parity with torchvision: its outputs committed once (tests/fixtures/make_torchvision_fixture.py)
 # ------------------------------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
-def torch_models():
-    """torchvision resnet18 and efficientnet_b0 with random weights and randomised BN, eval mode."""
-    pytest.importorskip("torchvision")
-    import torch
-    import torchvision
-
-    torch.manual_seed(0)
-    models = {"resnet18": torchvision.models.resnet18(weights=None), "efficientnet_b0": torchvision.models.efficientnet_b0(weights=None)}
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for model in models.values():
-            for module in model.modules():
-                if isinstance(module, torch.nn.BatchNorm2d):
-                    n = module.num_features
-                    module.weight.copy_(torch.rand(n, generator=generator) + 0.5)
-                    module.bias.copy_(0.1 * torch.randn(n, generator=generator))
-                    module.running_mean.copy_(0.1 * torch.randn(n, generator=generator))
-                    module.running_var.copy_(torch.rand(n, generator=generator) * 1.5 + 0.5)
-            model.eval()
-    return models
+def torchvision_fixture():
+    meta = json.loads(FIXTURE.with_suffix(".json").read_text())
+    with np.load(FIXTURE.with_suffix(".npz")) as archive:
+        return meta, {name: archive[name] for name in archive.files}
 
 
-@pytest.fixture(scope="module")
-def imported(torch_models, tmp_path_factory):
-    """Our variables from a .pth (ResNet18) and a .safetensors (EfficientNet-B0) export of torch_models."""
-    import torch
-
-    directory = tmp_path_factory.mktemp("torchvision_weights")
-    pth = directory / "resnet18.pth"
-    torch.save(torch_models["resnet18"].state_dict(), pth)
-    st = directory / "efficientnet_b0.safetensors"
-    weights.write_state_dict(st, {k: v.numpy() for k, v in torch_models["efficientnet_b0"].state_dict().items()})
-    return {"resnet18": weights.load_resnet18_variables(pth), "efficientnet_b0": weights.load_efficientnet_b0_variables(st)}
-
-
-def test_param_counts_equal_torchvision(torch_models, imported):
-    resnet = torch_models["resnet18"]
-    assert count_params(imported["resnet18"]["params"]) == sum(p.numel() for n, p in resnet.named_parameters() if not n.startswith("fc.")) == RESNET18_TRUNK_PARAMS
-    effnet = torch_models["efficientnet_b0"]
-    assert count_params(imported["efficientnet_b0"]["params"]) == sum(p.numel() for p in effnet.features.parameters()) == EFFICIENTNET_B0_FEATURES_PARAMS
-
-
-@pytest.mark.parametrize("arch", ["resnet18", "efficientnet_b0"])
-@pytest.mark.parametrize("hw", [(64, 96), (75, 101)], ids=["64x96", "75x101"])
-def test_outputs_match_torchvision(arch, hw, torch_models, imported):
-    import torch
-
-    rng = np.random.default_rng(1000 * hw[0] + hw[1])
-    images = rng.integers(0, 256, (2, *hw, 3), dtype=np.uint8)
-    x = np.asarray(normalize_imagenet(images))
-    net = torch_models[arch]
-    with torch.no_grad():
-        t = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-        if arch == "resnet18":
-            trunk = torch.nn.Sequential(*list(net.children())[:-2])
-            ref = trunk(t).numpy().transpose(0, 2, 3, 1)
-        else:
-            ref = torch.flatten(net.avgpool(net.features(t)), 1).numpy()
+@pytest.mark.parametrize("arch, suffix", [("resnet18", ".npz"), ("efficientnet_b0", ".safetensors")])
+def test_outputs_match_torchvision(arch, suffix, torchvision_fixture, tmp_path):
+    """torchvision's names, shapes and outputs: a file with its keys (regenerated from the
+    fixture's seed) loads into our frozen-BN trunk, which gives torchvision's eval-mode outputs."""
+    meta, outputs = torchvision_fixture
+    keys = meta[arch]["keys"]
+    assert meta[arch]["seed"] == SEEDS[arch]
+    weights.write_state_dict(tmp_path / f"{arch}{suffix}", random_state(keys, SEEDS[arch]))
+    variables = weights.load_variables(tmp_path / f"{arch}{suffix}", arch)
+    trunk_params = {"resnet18": RESNET18_TRUNK_PARAMS, "efficientnet_b0": EFFICIENTNET_B0_FEATURES_PARAMS}[arch]
+    assert count_params(variables["params"]) == trunk_params
+    assert sum(int(np.prod(shape)) for name, shape in keys if "running" not in name) == trunk_params
     model = ResNet18(norm="frozen_bn") if arch == "resnet18" else EfficientNetB0(norm="frozen_bn")
-    with jax.default_matmul_precision("highest"):  # no TF32 on GPU backends
-        ours = np.asarray(jax.jit(model.apply)(imported[arch], x))
-    assert ours.shape == ref.shape
-    err = _rel_err(ours, ref)
-    print(f"{arch} {hw}: max rel err {err:.2e}")
-    assert err < 1e-4, f"{arch} at {hw}: relative error {err:.2e} against torchvision"
+    apply = jax.jit(model.apply)
+    for hw in SIZES:
+        ref = outputs[f"{arch}/{hw[0]}x{hw[1]}"]
+        with jax.default_matmul_precision("highest"):  # no TF32 on GPU backends
+            ours = np.asarray(apply(variables, normalize_imagenet(fixture_images(hw))))
+        assert ours.shape == ref.shape
+        err = _rel_err(ours, ref)
+        assert err < 1e-4, f"{arch} at {hw}: relative error {err:.2e} against torchvision ({meta['versions']})"
 
 
 def test_pth_checkpoint_wrappers(tmp_path):
