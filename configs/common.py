@@ -226,6 +226,9 @@ def get_config(task: str, arg: str | None = None) -> ml_collections.ConfigDict:
     Variants: ``act`` (the ACT baseline), ``smoke`` / ``cpu`` (sizes), ``no_wavelet``,
     ``no_se2md``, ``no_wpm`` (the paper's ablations), ``finetune``; the wavelet-basis study is
     ``model.wavelet=sym5`` etc. They apply in phases (see ``_PHASES``), key=value pairs last.
+    ``pretrained.resnet18=PATH`` (or ``pretrained.efficientnet_b0=PATH``) also sets
+    ``model.norm=frozen_bn`` unless the argument sets ``model.norm``; with ``act`` it is ACT's own
+    trunk (torchvision's ImageNet ResNet18, BatchNorm frozen).
     """
     c = run_config(task)
     items = _split_arg(arg)
@@ -233,10 +236,13 @@ def get_config(task: str, arg: str | None = None) -> ml_collections.ConfigDict:
         if "=" not in item and item not in _PHASES:
             raise ValueError(f"unknown config variant {item!r}; known: {VARIANTS} or key=value")
     ordered = sorted(items, key=lambda i: _PHASES.get(i, len(VARIANTS)))  # stable: k=v keep their order
+    keys = {i.split("=", 1)[0].strip() for i in items if "=" in i}
     for item in ordered:
         if "=" in item:
             k, v = item.split("=", 1)
             set_path(c, k.strip(), v.strip())
+            if k.strip().startswith("pretrained.") and v.strip() and "model.norm" not in keys:
+                c.model.norm = "frozen_bn"  # the ImageNet files carry BatchNorm statistics
         elif item == "act":
             _apply_act(c)
         elif item == "smoke":

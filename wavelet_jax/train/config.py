@@ -9,6 +9,7 @@ import ml_collections
 from envs import CAMERAS, TASKS
 
 from wavelet_jax.policies import POLICIES, build_policy
+from wavelet_jax.train.pretrained import load_pretrained
 
 __all__ = ["ConfigError", "check_config", "config_fingerprint"]
 
@@ -29,7 +30,8 @@ def _positive(config, name: str) -> None:
 
 def check_config(config: ml_collections.ConfigDict) -> None:
     """Raises ``ConfigError`` naming the field for: unknown task, policy or camera, non-positive
-    sizes and rates, an image size the model cannot take, a horizon not divisible by 2**S."""
+    sizes and rates, an image size the model cannot take, a horizon not divisible by 2**S, a
+    ``config.pretrained`` file that is missing or does not fit the model (its first bad key named)."""
     if config.task not in TASKS:
         raise ConfigError(f"config.task = {config.task!r} is not a known task; choose one of {tuple(TASKS)}")
     if config.policy not in POLICIES:
@@ -75,9 +77,13 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"config.keep_checkpoints must be >= 1, got {config.keep_checkpoints}")
     # The model's own checks (dtype, norm, head counts, ...) raise ValueError naming the field.
     try:
-        build_policy(config)
+        pdef = build_policy(config)
     except ValueError as e:
         raise ConfigError(f"config.model: {e}") from e
+    try:
+        load_pretrained(config, pdef)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     if not math.isfinite(float(config.optim.lr)):
         raise ConfigError(f"config.optim.lr must be finite, got {config.optim.lr}")
 

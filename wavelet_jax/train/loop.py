@@ -184,7 +184,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                           "wavelet_jax.evaluation.harness.TrainingEvaluator) or set config.eval.every = 0")
     ft = finetune.setup(config, workdir, make_evaluator)  # a no-op without config.finetune; checks it now
     pdef = build_policy(config)
-    pretrained = load_pretrained(config, pdef)  # None without config.pretrained files; checks them now
+    pretrained = load_pretrained(config, pdef)  # None without config.pretrained files (checked above)
     missing = dataset_shortfall(config)
     if missing:
         raise ConfigError(f"config.data.dir {data_dir_of(config)} lacks {missing} of config.data.episodes = "
