@@ -74,7 +74,7 @@ def test_bad_files_are_refused_naming_the_key(tmp_path):
     full = tmp_path / "resnet18_imagenet_sized.safetensors"  # torchvision's names and sizes (width 64)
     meta = json.loads(FIXTURE.with_suffix(".json").read_text())
     weights.write_state_dict(full, random_state(meta["resnet18"]["keys"], 0))
-    with pytest.raises(ConfigError, match=r"config\.pretrained\.resnet18 = .*does not fit resnet18\(width=8\): "
+    with pytest.raises(ConfigError, match=r"config\.pretrained\.resnet18 = .*sized by config\.model\.backbone_width\): .*does not fit resnet18\(width=8\): "
                                           r"100 problem\(s\):\n  key 'bn1\.bias' has shape \(64,\), expected \(8,\)"):
         check_config(_config(resnet18=str(full)))
     renamed = tmp_path / "renamed.safetensors"

@@ -39,11 +39,12 @@ def load_pretrained(config: ml_collections.ConfigDict, pdef) -> Callable[[dict],
             raise ValueError(f"{where}: this model has no {arch} (ACT has none; the Wavelet Policy none with "
                              "config.model.use_wpm = False)")
         if arch == "resnet18":
-            kwargs = dict(width=cfg.backbone_width)
+            kwargs, sized_by = dict(width=cfg.backbone_width), "config.model.backbone_width"
         else:
             kwargs = dict(width_mult=cfg.bg_width_mult, depth_mult=cfg.bg_depth_mult)
+            sized_by = "config.model.bg_width_mult, bg_depth_mult"
         try:
             loaded[arch] = weights.load_variables(path, arch, **kwargs)
         except (OSError, ValueError, ImportError) as e:
-            raise ValueError(f"{where}: {e}") from None
+            raise ValueError(f"{where} (its network sized by {sized_by}): {e}") from None
     return lambda variables: with_pretrained_backbones(variables, cfg, **loaded)
