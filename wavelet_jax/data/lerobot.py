@@ -1,33 +1,26 @@
-"""LeRobot datasets: read as ``Episode``s (training reads a converted hdf5 copy), and episodes written as one.
+"""LeRobot datasets: read as ``Episode``s (training reads an hdf5 copy), and episodes written as one.
 
     python -m wavelet_jax.data.lerobot --from data/insertion_64x64_top --out lerobot/insertion --version v3.0
 
-The layouts follow LeRobot's dataset code: lerobot 0.3.3 (``codebase_version`` "v2.1") and lerobot 0.4.4
-("v3.0"). Both have ``meta/info.json`` (``fps``, ``chunks_size``, the ``data_path`` / ``video_path``
-templates, ``features``: name -> dtype, shape, names) and one parquet row per frame (``timestamp``,
-``frame_index``, ``episode_index``, ``index``, ``task_index`` and the features that are not videos):
+Layouts as LeRobot's code writes them: lerobot 0.3.3 (``codebase_version`` "v2.1") and 0.4.4 ("v3.0").
+Both: ``meta/info.json`` (fps, chunks_size, ``data_path`` / ``video_path`` templates, ``features``
+name -> dtype / shape / names); a parquet row per frame (timestamp, frame_index, episode_index, index,
+task_index and the non-video features). v2.1: a parquet per episode (``data/chunk-{episode_chunk:03d}/
+episode_{episode_index:06d}.parquet``) and an mp4 per camera and episode (``videos/chunk-{episode_chunk:03d}/
+{video_key}/episode_{episode_index:06d}.mp4``), episode_chunk = episode_index // chunks_size;
+``meta/episodes.jsonl`` (episode_index, tasks, length), ``meta/tasks.jsonl``, ``meta/episodes_stats.jsonl``.
+v3.0: many episodes per ``data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet`` and per
+``videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4`` (frames concatenated);
+``meta/episodes/chunk-*/file-*.parquet``, a row per episode: tasks, length, data/{chunk,file}_index,
+dataset_{from,to}_index, videos/<key>/{chunk_index, file_index, from_timestamp, to_timestamp},
+meta/episodes/{chunk,file}_index, stats/<feature>/<stat>; ``meta/tasks.parquet``; ``meta/stats.json``.
 
-- v2.1: one parquet per episode at ``data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet``
-  and one mp4 per camera and episode at ``videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4``
-  (episode_chunk = episode_index // chunks_size); ``meta/episodes.jsonl`` ({episode_index, tasks, length}),
-  ``meta/tasks.jsonl`` ({task_index, task}), ``meta/episodes_stats.jsonl`` ({episode_index, stats}).
-- v3.0: many episodes per ``data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet``, their frames
-  concatenated per ``videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4``;
-  ``meta/episodes/chunk-*/file-*.parquet`` has a row per episode (episode_index, tasks, length,
-  data/chunk_index, data/file_index, dataset_from_index, dataset_to_index, videos/<key>/chunk_index,
-  videos/<key>/file_index, videos/<key>/from_timestamp, videos/<key>/to_timestamp,
-  meta/episodes/chunk_index, meta/episodes/file_index, stats/<feature>/<stat>); ``meta/tasks.parquet``
-  (column task_index, the task strings as the pandas index); ``meta/stats.json``.
-
-Features map to ours: ``observation.state`` -> qpos, ``action`` -> action, ``observation.velocity`` ->
-qvel (zeros where a dataset has none; training reads no qvel), video ``observation.images.<cam>`` ->
-images[cam]. LeRobot has no background images: training takes each episode's first frame.
-
-Written: v3.0 puts every episode in one data file and one video file per camera. Videos are H.264
-(libx264), yuv444p, lossless (``-qp 0``), a keyframe every 2 frames, as LeRobot's encoder can write
-them; the RGB <-> YUV conversion moves a pixel value by a level or two. Statistics are LeRobot's
-min / max / mean / std / count per feature (images per channel in [0, 1], from up to 100 frames).
-The output directory is written under a temporary name and renamed when complete.
+Ours <- theirs: qpos <- ``observation.state``, action <- ``action``, qvel <- ``observation.velocity``
+(zeros if absent; training reads no qvel), images[cam] <- video ``observation.images.<cam>``; no
+background image (training takes the first frame). Written: v3.0 as one data file and one video file
+per camera; videos H.264 (libx264) yuv444p lossless (``-qp 0``), a keyframe every 2 frames, which
+LeRobot's encoder also offers (the RGB <-> YUV conversion moves pixel values by a level or two);
+LeRobot's statistics (min, max, mean, std, count; images per channel in [0, 1], from <= 100 frames).
 """
 
 from __future__ import annotations
@@ -50,13 +43,12 @@ from tqdm.auto import tqdm
 
 from wavelet_jax.data import episodes as ep
 
-VERSIONS = ("v2.1", "v3.0")
-INFO = "meta/info.json"
+VERSIONS, INFO, CHUNKS_SIZE = ("v2.1", "v3.0"), "meta/info.json", 1000
 STATE, VELOCITY, ACTION, IMAGES = "observation.state", "observation.velocity", "action", "observation.images."
-V21_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-V21_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
-V30_FILE = "chunk-{chunk_index:03d}/file-{file_index:03d}"
-CHUNKS_SIZE = 1000
+PATHS = {"v2.1": ("data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+                  "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"),
+         "v3.0": ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                  "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")}
 
 
 def is_lerobot(path: str | os.PathLike) -> bool:
@@ -65,7 +57,7 @@ def is_lerobot(path: str | os.PathLike) -> bool:
 
 
 def read_info(root: str | os.PathLike) -> dict:
-    """``meta/info.json`` of a v2.1 or v3.0 dataset; ``EpisodeError`` naming the file otherwise."""
+    """``meta/info.json`` of a v2.1 or v3.0 dataset, else ``EpisodeError`` naming the file."""
     path = Path(root) / INFO
     try:
         info = json.loads(path.read_text())
@@ -73,42 +65,33 @@ def read_info(root: str | os.PathLike) -> dict:
         raise ep.EpisodeError(f"{path}: cannot be read as JSON: {e}") from e
     if info.get("codebase_version") not in VERSIONS:
         raise ep.EpisodeError(f"{path}: codebase_version {info.get('codebase_version')!r} is not one of {VERSIONS}")
-    missing = [k for k in ("fps", "chunks_size", "data_path", "video_path", "features") if k not in info]
-    if missing or not {STATE, ACTION} <= set(info["features"]):
-        raise ep.EpisodeError(f"{path}: lacks {missing or [STATE, ACTION]}")
+    if not {"fps", "chunks_size", "data_path", "video_path", "features"} <= set(info) or not {STATE, ACTION} <= set(info["features"]):
+        raise ep.EpisodeError(f"{path}: needs fps, chunks_size, data_path, video_path and features {STATE}, {ACTION}")
     return info
 
 
 def _index(root: Path, info: dict, keys: Sequence[str]) -> list[tuple[int, int, Path, dict]]:
-    """(episode_index, length, data file, video key -> (mp4, first frame)) of every episode."""
+    """(episode_index, length, data file, video key -> (mp4, first frame)) per episode, in order."""
     if info["codebase_version"] == "v2.1":
-        lines = (root / "meta/episodes.jsonl").read_text().splitlines()
-        rows = sorted((json.loads(x) for x in lines if x.strip()), key=lambda r: r["episode_index"])
-        out = []
-        for r in rows:
-            fmt = dict(episode_chunk=r["episode_index"] // info["chunks_size"], episode_index=r["episode_index"])
-            videos = {k: (root / info["video_path"].format(video_key=k, **fmt), 0) for k in keys}
-            out.append((r["episode_index"], r["length"], root / info["data_path"].format(**fmt), videos))
-        return out
+        rows = [json.loads(x) for x in (root / "meta/episodes.jsonl").read_text().splitlines() if x.strip()]
+        fmt = [dict(episode_chunk=r["episode_index"] // info["chunks_size"], episode_index=r["episode_index"]) for r in rows]
+        return sorted((r["episode_index"], r["length"], root / info["data_path"].format(**f),
+                       {k: (root / info["video_path"].format(video_key=k, **f), 0) for k in keys}) for r, f in zip(rows, fmt))
+    files = sorted((root / "meta/episodes").glob("*/*.parquet"))
     cols = ["episode_index", "length", "data/chunk_index", "data/file_index"]
     cols += [f"videos/{k}/{c}" for k in keys for c in ("chunk_index", "file_index", "from_timestamp")]
-    files = sorted((root / "meta/episodes").glob("*/*.parquet"))
-    if not files:
-        raise ep.EpisodeError(f"{root / 'meta/episodes'}: no parquet files")
-    rows = sorted(pa.concat_tables([pq.read_table(f, columns=cols) for f in files]).to_pylist(),
-                  key=lambda r: r["episode_index"])
+    rows = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]).to_pylist() if files else []
 
     def path(template, r, prefix, **kw):
         return root / template.format(chunk_index=r[prefix + "chunk_index"], file_index=r[prefix + "file_index"], **kw)
 
-    return [(r["episode_index"], r["length"], path(info["data_path"], r, "data/"),
-             {k: (path(info["video_path"], r, f"videos/{k}/", video_key=k),
-                  round(r[f"videos/{k}/from_timestamp"] * info["fps"])) for k in keys}) for r in rows]
+    return sorted((r["episode_index"], r["length"], path(info["data_path"], r, "data/"),
+                   {k: (path(info["video_path"], r, f"videos/{k}/", video_key=k),
+                        round(r[f"videos/{k}/from_timestamp"] * info["fps"])) for k in keys}) for r in rows)
 
 
 class _Frames:
-    """Decodes one camera's mp4 files forward (ffmpeg, RGB), so that episodes stored one after another in a
-    file are read in one pass."""
+    """One camera's mp4 files decoded forward by ffmpeg (RGB), so the episodes of a file take one pass."""
 
     def __init__(self, shape):
         self.shape, self.path, self.proc, self.pos = tuple(shape), None, None, 0
@@ -123,46 +106,39 @@ class _Frames:
         buf = self.proc.stdout.read(size * n)
         self.pos = start + len(buf) // size
         if len(buf) != size * n:
-            err = self.close()
             raise ep.EpisodeError(f"{path}: has {self.pos - start} of the {n} frames {self.shape} from frame {start} "
-                                  f"that the episode needs {err}")
+                                  f"that the episode needs {self.close()}")
         return np.frombuffer(buf, np.uint8).reshape(n, *self.shape)
 
     def close(self) -> str:
         if self.proc is None:
             return ""
-        self.proc.stdout.close()
         self.proc.kill()
-        err, self.proc, self.path = self.proc.stderr.read().decode(errors="replace").strip(), None, None
+        err, self.proc, self.path = self.proc.communicate()[1].decode(errors="replace").strip(), None, None
         return err
 
 
 def read_lerobot(root: str | os.PathLike, cameras: Sequence[str] | None = None) -> Iterator[ep.Episode]:
-    """The episodes of a LeRobot v2.1 or v3.0 dataset in episode order (all its cameras by default);
-    ``attrs`` hold ``control_hz`` (the dataset's fps) and ``lerobot_episode_index``."""
-    root = Path(root)
-    info = read_info(root)
+    """The episodes of a LeRobot v2.1 or v3.0 dataset in order, with ``cameras`` (default: all); ``attrs``
+    hold ``control_hz`` (the dataset's fps) and ``lerobot_episode_index``."""
+    root, info = Path(root), read_info(root)
     feats = info["features"]
     cams = [k[len(IMAGES):] for k, f in feats.items() if k.startswith(IMAGES) and f["dtype"] == "video"]
-    missing = [c for c in cameras or () if c not in cams]
-    if missing or not cams:
-        raise ep.EpisodeError(f"{root / INFO}: no video feature {IMAGES}<cam> for {missing or 'any camera'}; has {cams}")
+    if not cams or not set(cameras or ()) <= set(cams):
+        raise ep.EpisodeError(f"{root / INFO}: no video feature {IMAGES}<cam> for {list(cameras or ['any camera'])}; has {cams}")
     cams = list(cameras or cams)
-    frames = {c: _Frames(feats[IMAGES + c]["shape"]) for c in cams}
-    table = (None, None)
+    frames, table = {c: _Frames(feats[IMAGES + c]["shape"]) for c in cams}, (None, None)
     try:
         for e, T, data, videos in _index(root, info, [IMAGES + c for c in cams]):
-            if table[0] != data:
-                table = (data, pq.read_table(data))
+            table = table if table[0] == data else (data, pq.read_table(data))
             rows = table[1].filter(pa.compute.equal(table[1]["episode_index"], e)).sort_by("frame_index")
             if rows.num_rows != T:
                 raise ep.EpisodeError(f"{data}: episode {e} has {rows.num_rows} frames, meta/ says {T}")
             vec = {k: np.asarray(rows[k].combine_chunks().flatten(), np.float32).reshape(T, -1)
                    for k in (STATE, VELOCITY, ACTION) if k in rows.column_names}
-            yield ep.Episode(
-                qpos=vec[STATE], qvel=vec.get(VELOCITY, np.zeros_like(vec[STATE])), action=vec[ACTION],
-                images={c: frames[c].read(*videos[IMAGES + c], T) for c in cams}, background=None, spawn=None,
-                seed=None, task=None, attrs={"control_hz": float(info["fps"]), "lerobot_episode_index": e})
+            yield ep.Episode(qpos=vec[STATE], qvel=vec.get(VELOCITY, np.zeros_like(vec[STATE])), action=vec[ACTION],
+                             images={c: frames[c].read(*videos[IMAGES + c], T) for c in cams}, background=None,
+                             spawn=None, seed=None, task=None, attrs={"control_hz": float(info["fps"]), "lerobot_episode_index": e})
     except (OSError, KeyError, pa.ArrowException) as err:
         raise ep.EpisodeError(f"{root}: cannot be read as a LeRobot {info['codebase_version']} dataset: {err!r}") from err
     finally:
@@ -171,8 +147,7 @@ def read_lerobot(root: str | os.PathLike, cameras: Sequence[str] | None = None) 
 
 
 def _stats(x: np.ndarray, image: bool = False) -> dict:
-    """LeRobot's per-episode statistics; images per channel in [0, 1] from up to 100 frames, [3, 1, 1]."""
-    if image:
+    if image:  # per channel, in [0, 1], from up to 100 evenly spaced frames: [3, 1, 1]
         x = x[np.linspace(0, len(x) - 1, min(len(x), 100)).round().astype(int)].transpose(0, 3, 1, 2) / 255.0
     axes, shape = ((0, 2, 3), (3, 1, 1)) if image else (0, (-1,))
     s = dict(min=x.min(axes), max=x.max(axes), mean=x.mean(axes), std=x.std(axes))
@@ -188,103 +163,30 @@ def _pooled(stats: list[dict]) -> dict:
                 mean=mean.tolist(), std=np.sqrt((w * (sd**2 + (m - mean) ** 2)).sum(0)).tolist(), count=[int(n.sum())])
 
 
-def _info(version: str, fps: int, e: ep.Episode) -> dict:
-    from envs.scene import ARM_JOINTS, ARMS  # our 14-D layout: per arm 6 joints + gripper
-
-    names = [f"{a}_{j}" for a in ARMS for j in (*ARM_JOINTS, "gripper")]
-    vec = {k: {"dtype": "float32", "shape": [x.shape[1]], "names": names if x.shape[1] == len(names) else None}
-           for k, x in ((STATE, e.qpos), (VELOCITY, e.qvel), (ACTION, e.action))}
+def _features(e: ep.Episode, fps: int) -> dict:
     H, W = next(iter(e.images.values())).shape[1:3]
     video = {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"], "info": {
         "video.height": H, "video.width": W, "video.codec": "h264", "video.pix_fmt": "yuv444p",
         "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False}}
-    scalars = {k: {"dtype": "int64", "shape": [1], "names": None} for k in ("frame_index", "episode_index", "index", "task_index")}
-    v3 = version == "v3.0"
-    return {"codebase_version": version, "robot_type": "aloha", "chunks_size": CHUNKS_SIZE, "fps": fps,
-            "data_path": f"data/{V30_FILE}.parquet" if v3 else V21_DATA,
-            "video_path": "videos/{video_key}/" + V30_FILE + ".mp4" if v3 else V21_VIDEO,
-            "features": vec | {IMAGES + c: video for c in sorted(e.images)}
-            | {"timestamp": {"dtype": "float32", "shape": [1], "names": None}} | scalars}
+    one = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    return ({k: {"dtype": "float32", "shape": [x.shape[1]], "names": None}
+             for k, x in ((STATE, e.qpos), (VELOCITY, e.qvel), (ACTION, e.action))}
+            | {IMAGES + c: video for c in sorted(e.images)} | {"timestamp": one("float32")}
+            | {k: one("int64") for k in ("frame_index", "episode_index", "index", "task_index")})
 
 
-def write_lerobot(episodes: Iterable[ep.Episode], out: str | os.PathLike, version: str = "v3.0",
-                  fps: float | None = None, progress: bool = True) -> Path:
-    """Writes episodes (at least one; same cameras, sizes, dimensions) as a new LeRobot dataset ``out``
-    (which must not exist); ``fps`` defaults to the first episode's ``control_hz`` attribute."""
-    out, v3 = Path(out), version == "v3.0"
-    if version not in VERSIONS:
-        raise ValueError(f"version must be one of {VERSIONS}, got {version!r}")
-    if out.exists():
-        raise FileExistsError(f"{out}: exists; a LeRobot dataset is written into a new directory")
-    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp"
-    info, tasks, metas, tables, videos, total = None, {}, [], [], {}, 0
-    try:
-        for i, e in enumerate(tqdm(episodes, desc=f"writing {out}", disable=not progress)):
-            if info is None:
-                fps = int(round(fps or e.attrs.get("control_hz", 0)))
-                if fps <= 0:
-                    raise ValueError("pass fps: the episodes have no control_hz attribute")
-                info = _info(version, fps, e)
-            fmt = dict(episode_chunk=i // CHUNKS_SIZE, episode_index=i, chunk_index=0, file_index=0)
-            if _info(version, fps, e)["features"] != info["features"]:
-                raise ep.EpisodeError(f"episode {i}: cameras, image size or dimensions differ from episode 0's")
-            T, t, task = e.length, np.arange(e.length), e.task or "demonstration"
-            cols = {STATE: e.qpos, VELOCITY: e.qvel, ACTION: e.action, "timestamp": (t / fps).astype(np.float32),
-                    "frame_index": t, "episode_index": np.full(T, i), "index": total + t,
-                    "task_index": np.full(T, tasks.setdefault(task, len(tasks)))}
-            meta = {"episode_index": i, "tasks": [task], "length": T, "data/chunk_index": 0, "data/file_index": 0,
-                    "dataset_from_index": total, "dataset_to_index": total + T,
-                    "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
-            stats = {k: _stats(np.asarray(v, np.float64)) for k, v in cols.items()}
-            for c in sorted(e.images):
-                k, first = IMAGES + c, total if v3 else 0
-                if k not in videos or not v3:
-                    if k in videos:
-                        videos[k].close()
-                    videos[k] = _Encoder(tmp / info["video_path"].format(video_key=k, **fmt), e.images[c].shape[1:], fps)
-                videos[k].send(e.images[c])
-                stats[k] = _stats(e.images[c], image=True)
-                meta |= {f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
-                         f"videos/{k}/from_timestamp": first / fps, f"videos/{k}/to_timestamp": (first + T) / fps}
-            tables.append(pa.table({k: pa.FixedSizeListArray.from_arrays(pa.array(v.ravel()), v.shape[1]) if v.ndim == 2
-                                    else pa.array(v) for k, v in cols.items()}))
-            if not v3:
-                _parquet(tables.pop(), tmp / info["data_path"].format(**fmt))
-            metas.append((meta, stats))
-            total += T
-        if info is None:
-            raise ValueError(f"{out}: no episodes to write")
-        for v in videos.values():
-            v.close()
-        n, meta_dir = len(metas), tmp / "meta"
-        meta_dir.mkdir(parents=True, exist_ok=True)
-        info |= {"total_episodes": n, "total_frames": total, "total_tasks": len(tasks), "splits": {"train": f"0:{n}"}}
-        if v3:
-            info |= {"data_files_size_in_mb": 100, "video_files_size_in_mb": 200}
-            _parquet(pa.concat_tables(tables), tmp / info["data_path"].format(chunk_index=0, file_index=0))
-            rows = [m | {f"stats/{k}/{s}": v for k, st in stats.items() for s, v in st.items()} for m, stats in metas]
-            _parquet(pa.Table.from_pylist(rows), meta_dir / "episodes" / (V30_FILE.format(chunk_index=0, file_index=0) + ".parquet"))
-            # A DataFrame indexed by the task strings, as pandas stores it (what LeRobot's load_tasks reads).
-            cols = [{"name": n, "field_name": f, "pandas_type": p, "numpy_type": t, "metadata": None} for n, f, p, t in
-                    (("task_index", "task_index", "int64", "int64"), (None, "__index_level_0__", "unicode", "object"))]
-            pandas = json.dumps({"index_columns": ["__index_level_0__"], "column_indexes": [], "columns": cols})
-            _parquet(pa.table({"task_index": list(tasks.values()), "__index_level_0__": list(tasks)})
-                     .replace_schema_metadata({"pandas": pandas}), meta_dir / "tasks.parquet")
-            stats = {k: _pooled([s[k] for _, s in metas]) for k in metas[0][1]}
-            (meta_dir / "stats.json").write_text(json.dumps(stats, indent=1))
-        else:
-            info |= {"total_chunks": (n - 1) // CHUNKS_SIZE + 1, "total_videos": n * len(videos)}
-            for name, lines in (("episodes", [{k: m[k] for k in ("episode_index", "tasks", "length")} for m, _ in metas]),
-                                ("tasks", [{"task_index": v, "task": k} for k, v in tasks.items()]),
-                                ("episodes_stats", [{"episode_index": m["episode_index"], "stats": s} for m, s in metas])):
-                (meta_dir / f"{name}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
-        (meta_dir / "info.json").write_text(json.dumps(info, indent=1))
-        os.replace(tmp, out)
-    finally:
-        for v in videos.values():
-            v.kill()
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out
+def _encoder(path: Path, shape, fps: int) -> subprocess.Popen:
+    """An ffmpeg process that writes the RGB frames sent to its stdin as lossless H.264 yuv444p."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return subprocess.Popen([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+                             "-s", f"{shape[1]}x{shape[0]}", "-r", str(fps), "-i", "-", "-c:v", "libx264",
+                             "-pix_fmt", "yuv444p", "-qp", "0", "-g", "2", str(path)], stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _finish(proc: subprocess.Popen) -> None:
+    err = proc.communicate()[1].decode(errors="replace").strip()
+    if proc.returncode:
+        raise OSError(f"{proc.args[-1]}: ffmpeg failed: {err}")
 
 
 def _parquet(table: pa.Table, path: Path) -> None:
@@ -292,28 +194,81 @@ def _parquet(table: pa.Table, path: Path) -> None:
     pq.write_table(table, path)
 
 
-class _Encoder:
-    """An ffmpeg process writing RGB frames to a lossless H.264 yuv444p mp4."""
-
-    def __init__(self, path: Path, shape, fps: int):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        (H, W, _), self.path = shape, path
-        cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{W}x{H}",
-               "-r", str(fps), "-i", "-", "-c:v", "libx264", "-pix_fmt", "yuv444p", "-qp", "0", "-g", "2", str(path)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
-
-    def send(self, frames: np.ndarray) -> None:
-        self.proc.stdin.write(np.ascontiguousarray(frames, np.uint8).tobytes())
-
-    def close(self) -> None:
-        if not self.proc.stdin.closed:
-            self.proc.stdin.close()
-            if self.proc.wait():
-                raise OSError(f"{self.path}: ffmpeg failed: {self.proc.stderr.read().decode(errors='replace').strip()}")
-
-    def kill(self) -> None:
-        self.proc.kill()
-        self.proc.wait()
+def write_lerobot(episodes: Iterable[ep.Episode], out: str | os.PathLike, version: str = "v3.0",
+                  fps: float | None = None, progress: bool = True) -> Path:
+    """Writes episodes (at least one; same cameras, sizes, dimensions) as a new LeRobot dataset ``out``
+    (written under a temporary name, then renamed); ``fps`` defaults to the episodes' ``control_hz``."""
+    out, v3 = Path(out), version == "v3.0"
+    if version not in VERSIONS or out.exists():
+        raise FileExistsError(f"{out}: exists") if out.exists() else ValueError(f"version {version!r} not in {VERSIONS}")
+    tmp, fmt0 = out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp", dict(chunk_index=0, file_index=0)
+    feats, tasks, metas, tables, videos, total = None, {}, [], [], {}, 0
+    try:
+        for i, e in enumerate(tqdm(episodes, desc=f"writing {out}", disable=not progress)):
+            fps = int(round(fps or e.attrs.get("control_hz", 0)))
+            if fps <= 0:
+                raise ValueError("pass fps: the episodes have no control_hz attribute")
+            if (feats := feats or _features(e, fps)) != _features(e, fps):
+                raise ep.EpisodeError(f"episode {i}: cameras, image size or dimensions differ from episode 0's")
+            T, t, task, fmt = e.length, np.arange(e.length), e.task or "demonstration", dict(fmt0, episode_chunk=i // CHUNKS_SIZE, episode_index=i)
+            cols = {STATE: e.qpos, VELOCITY: e.qvel, ACTION: e.action, "timestamp": (t / fps).astype(np.float32),
+                    "frame_index": t, "episode_index": np.full(T, i), "index": total + t,
+                    "task_index": np.full(T, tasks.setdefault(task, len(tasks)))}
+            meta = {"episode_index": i, "tasks": [task], "length": T, "data/chunk_index": 0, "data/file_index": 0,
+                    "dataset_from_index": total, "dataset_to_index": total + T,
+                    "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
+            stats = {k: _stats(np.asarray(v, np.float64)) for k, v in cols.items()}
+            for c, x in sorted(e.images.items()):
+                k, first = IMAGES + c, total if v3 else 0
+                if k not in videos or not v3:
+                    if k in videos:
+                        _finish(videos.pop(k))
+                    videos[k] = _encoder(tmp / PATHS[version][1].format(video_key=k, **fmt), x.shape[1:], fps)
+                videos[k].stdin.write(np.ascontiguousarray(x).tobytes())
+                stats[k] = _stats(x, image=True)
+                meta |= {f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
+                         f"videos/{k}/from_timestamp": first / fps, f"videos/{k}/to_timestamp": (first + T) / fps}
+            tables.append(pa.table({k: pa.FixedSizeListArray.from_arrays(pa.array(v.ravel()), v.shape[1]) if v.ndim == 2
+                                    else pa.array(v) for k, v in cols.items()}))
+            if not v3:
+                _parquet(tables.pop(), tmp / PATHS[version][0].format(**fmt))
+            metas.append((meta, stats))
+            total += T
+        if feats is None:
+            raise ValueError(f"{out}: no episodes to write")
+        for k in list(videos):
+            _finish(videos.pop(k))
+        n, meta_dir = len(metas), tmp / "meta"
+        meta_dir.mkdir(parents=True, exist_ok=True)
+        info = {"codebase_version": version, "robot_type": "aloha", "total_episodes": n, "total_frames": total,
+                "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE, "fps": fps, "splits": {"train": f"0:{n}"},
+                "data_path": PATHS[version][0], "video_path": PATHS[version][1], "features": feats}
+        if v3:
+            info |= {"data_files_size_in_mb": 100, "video_files_size_in_mb": 200}
+            _parquet(pa.concat_tables(tables), tmp / PATHS[version][0].format(**fmt0))
+            rows = [m | {f"stats/{k}/{s}": v for k, st in stats.items() for s, v in st.items()} for m, stats in metas]
+            _parquet(pa.Table.from_pylist(rows), meta_dir / "episodes/chunk-000/file-000.parquet")
+            # pandas' layout of a DataFrame indexed by the task strings (what LeRobot's load_tasks reads)
+            cols = [{"name": n, "field_name": f, "pandas_type": p, "numpy_type": d, "metadata": None} for n, f, p, d in
+                    (("task_index", "task_index", "int64", "int64"), (None, "__index_level_0__", "unicode", "object"))]
+            pandas = json.dumps({"index_columns": ["__index_level_0__"], "column_indexes": [], "columns": cols})
+            _parquet(pa.table({"task_index": list(tasks.values()), "__index_level_0__": list(tasks)})
+                     .replace_schema_metadata({"pandas": pandas}), meta_dir / "tasks.parquet")
+            (meta_dir / "stats.json").write_text(json.dumps({k: _pooled([s[k] for _, s in metas]) for k in metas[0][1]}))
+        else:
+            info |= {"total_chunks": (n - 1) // CHUNKS_SIZE + 1, "total_videos": n * sum(k.startswith(IMAGES) for k in feats)}
+            for name, lines in (("episodes", [{k: m[k] for k in ("episode_index", "tasks", "length")} for m, _ in metas]),
+                                ("tasks", [{"task_index": v, "task": k} for k, v in tasks.items()]),
+                                ("episodes_stats", [{"episode_index": m["episode_index"], "stats": s} for m, s in metas])):
+                (meta_dir / f"{name}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+        (meta_dir / "info.json").write_text(json.dumps(info, indent=1))
+        os.replace(tmp, out)
+    finally:
+        for proc in videos.values():
+            proc.kill()
+            proc.communicate()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
 
 
 def episode_dir(path: str | os.PathLike, root: str | os.PathLike = "data") -> Path:
@@ -341,11 +296,11 @@ def episode_dir(path: str | os.PathLike, root: str | os.PathLike = "data") -> Pa
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description="Write a directory of our hdf5 episodes as a LeRobot dataset.")
+    p = argparse.ArgumentParser(description="Write a directory of our hdf5 episodes as a new LeRobot dataset.")
     p.add_argument("--from", dest="source", required=True, help="directory of episode_{i}.hdf5 files")
-    p.add_argument("--out", required=True, help="new LeRobot dataset directory (must not exist)")
-    p.add_argument("--version", default="v3.0", choices=VERSIONS, help="LeRobot codebase_version (default v3.0)")
-    p.add_argument("--fps", type=float, help="frame rate (default: the episodes' control_hz)")
+    p.add_argument("--out", required=True, help="the LeRobot dataset directory to create")
+    p.add_argument("--version", default="v3.0", choices=VERSIONS, help="LeRobot codebase_version (default: v3.0)")
+    p.add_argument("--fps", type=float, help="frames per second (default: the episodes' control_hz)")
     a = p.parse_args(argv)
     out = write_lerobot((ep.read_episode(f) for f in ep.list_episodes(a.source)), a.out, a.version, a.fps)
     print(f"wrote {read_info(out)['total_episodes']} episodes to {out}")

@@ -24,7 +24,7 @@ import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
 from wavelet_jax import checkpoint as ckpt
-from wavelet_jax.data import episodes
+from wavelet_jax.data import episodes, lerobot
 from wavelet_jax.data import memory as data_memory
 from wavelet_jax.data import pipeline
 from wavelet_jax.data.stats import load_or_compute_stats, write_json_atomic
@@ -49,15 +49,19 @@ class NonFiniteLossError(RuntimeError):
 
 
 def data_dir_of(config: ml_collections.ConfigDict) -> Path:
-    """``config.data.dir``, or (when empty) ``data/<task>_<H>x<W>_<cameras>``."""
+    """``config.data.dir`` (for a LeRobot dataset its hdf5 copy, made once: ``data.lerobot.episode_dir``),
+    or (when empty) ``data/<task>_<H>x<W>_<cameras>``."""
     if config.data.dir:
-        return Path(config.data.dir)
+        return lerobot.episode_dir(config.data.dir)
     h, w = config.image_size
     return Path("data") / f"{config.task}_{h}x{w}_{'-'.join(config.cameras)}"
 
 
 def dataset_shortfall(config: ml_collections.ConfigDict) -> int:
-    """How many episodes the config's dataset lacks (0: it holds ``config.data.episodes``)."""
+    """How many episodes the config's dataset lacks (0: it holds ``config.data.episodes``, or it is a
+    LeRobot dataset, which has the episodes it has)."""
+    if lerobot.is_lerobot(config.data.dir):
+        return 0
     data_dir = data_dir_of(config)
     have = len(episodes.list_episodes(data_dir, require=False)) if data_dir.exists() else 0
     return max(0, int(config.data.episodes) - have)
