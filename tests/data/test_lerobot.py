@@ -140,7 +140,10 @@ def test_bad_lerobot_input_names_the_file(tmp_path):
     with pytest.raises(ep.EpisodeError, match="no video feature observation.images.<cam> for \\['angle'\\]"):
         list(lerobot.read_lerobot(root, ["angle"]))
     info_path.write_text(json.dumps(meta | {"codebase_version": "v2.0"}))
-    with pytest.raises(ep.EpisodeError, match=f"{info_path}: codebase_version 'v2.0' is not one of"):
+    with pytest.raises(ep.EpisodeError, match=f"{info_path}: not LeRobot's info.json: .*codebase_version 'v2.0' is not one of"):
+        list(lerobot.read_lerobot(root))
+    info_path.write_text(json.dumps({k: v for k, v in meta.items() if k != "fps"}))
+    with pytest.raises(ep.EpisodeError, match="not LeRobot's info.json: KeyError\\('fps'\\)"):
         list(lerobot.read_lerobot(root))
     info_path.write_text(json.dumps(meta))
     (root / "videos/observation.images.top/chunk-000/file-001.mp4").unlink()
@@ -148,6 +151,7 @@ def test_bad_lerobot_input_names_the_file(tmp_path):
         list(lerobot.read_lerobot(root))
 
 
+@pytest.mark.slow
 def test_lerobot_datasets_train_from_the_cli(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
     for name, make in (("v21", make_v21), ("v30", make_v30)):
@@ -167,24 +171,32 @@ def test_lerobot_datasets_train_from_the_cli(tmp_path):
         assert summary["steps"] == 4 and all(np.isfinite(summary["best_val_l1"]))
 
 
-@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
-def test_our_episodes_written_as_lerobot_read_back_the_same(tmp_path, version):
+def test_our_episodes_written_as_lerobot_read_back_the_same(tmp_path):
     src = tmp_path / "ours"
     paths = write_synthetic(src, (12, 15, 9), cameras=("top", "angle"), size=(24, 32))
     out = tmp_path / "lerobot"
-    lerobot.main(["--from", str(src), "--out", str(out), "--version", version, "--fps", "20"])
+    lerobot.main(["--from", str(src), "--out", str(out), "--fps", "20"])
     info_ = lerobot.read_info(out)
-    assert info_["codebase_version"] == version and info_["fps"] == 20 and info_["total_frames"] == 36
-    if version == "v3.0":
-        eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-        assert [r["videos/observation.images.top/from_timestamp"] for r in eps] == [0, 12 / 20, 27 / 20]
-        assert [(r["dataset_from_index"], r["dataset_to_index"]) for r in eps] == [(0, 12), (12, 27), (27, 36)]
-        assert json.loads((out / "meta/stats.json").read_text())["action"]["count"] == [36]
-        assert pq.read_table(out / "meta/tasks.parquet").column("__index_level_0__").to_pylist() == ["transfer_cube"]
-    else:
-        assert (out / "videos/chunk-000/observation.images.angle/episode_000002.mp4").is_file()
-        lines = (out / "meta/episodes_stats.jsonl").read_text().splitlines()
-        assert [json.loads(x)["stats"]["observation.images.top"]["count"] for x in lines] == [[12], [15], [9]]
+    assert info_["codebase_version"] == "v3.0" and info_["fps"] == 20 and info_["total_frames"] == 36
+    assert info_["features"]["observation.images.angle"]["shape"] == [24, 32, 3]
+    # the files named by info.json's templates and meta/episodes, as LeRobot's v3.0 reader looks them up
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [r["episode_index"] for r in eps] == [0, 1, 2] and [r["length"] for r in eps] == [12, 15, 9]
+    assert [r["videos/observation.images.top/from_timestamp"] for r in eps] == [0, 12 / 20, 27 / 20]
+    assert [(r["dataset_from_index"], r["dataset_to_index"]) for r in eps] == [(0, 12), (12, 27), (27, 36)]
+    assert eps[1]["stats/observation.images.top/mean"] is not None and eps[2]["stats/action/count"] == [9]
+    data = pq.read_table(out / info_["data_path"].format(chunk_index=0, file_index=0))
+    assert data.column("index").to_pylist() == list(range(36)) and data.schema.field("action").type.list_size == 14
+    for cam in ("top", "angle"):
+        assert (out / info_["video_path"].format(video_key=f"observation.images.{cam}", chunk_index=0, file_index=0)).is_file()
+    stats = json.loads((out / "meta/stats.json").read_text())
+    assert stats["action"]["count"] == [36] and np.shape(stats["observation.images.top"]["mean"]) == (3, 1, 1)
+    actions = np.concatenate([ep.read_episode(p).action for p in paths])
+    np.testing.assert_allclose(stats["action"]["mean"], actions.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats["action"]["std"], actions.std(0), rtol=1e-5, atol=1e-6)
+    tasks = pq.read_table(out / "meta/tasks.parquet")
+    assert tasks.column("__index_level_0__").to_pylist() == ["transfer_cube"]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["__index_level_0__"]
     back = list(lerobot.read_lerobot(out))
     assert len(back) == len(paths)
     for p, b in zip(paths, back):
@@ -195,4 +207,5 @@ def test_our_episodes_written_as_lerobot_read_back_the_same(tmp_path, version):
             d = np.abs(b.images[cam].astype(int) - x)
             assert d.max() <= 2 and d.mean() < 0.6, (cam, d.max(), d.mean())
     with pytest.raises(FileExistsError, match="exists"):
-        lerobot.write_lerobot(back, out, version)
+        lerobot.write_lerobot(back, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lerobot", "ours"]  # no temporary directory left

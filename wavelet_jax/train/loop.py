@@ -49,8 +49,7 @@ class NonFiniteLossError(RuntimeError):
 
 
 def data_dir_of(config: ml_collections.ConfigDict) -> Path:
-    """``config.data.dir`` (for a LeRobot dataset its hdf5 copy, made once: ``data.lerobot.episode_dir``),
-    or (when empty) ``data/<task>_<H>x<W>_<cameras>``."""
+    """``config.data.dir`` (a LeRobot dataset's hdf5 copy: ``lerobot.episode_dir``), or ``data/<task>_<H>x<W>_<cameras>``."""
     if config.data.dir:
         return lerobot.episode_dir(config.data.dir)
     h, w = config.image_size
@@ -58,8 +57,7 @@ def data_dir_of(config: ml_collections.ConfigDict) -> Path:
 
 
 def dataset_shortfall(config: ml_collections.ConfigDict) -> int:
-    """How many episodes the config's dataset lacks (0: it holds ``config.data.episodes``, or it is a
-    LeRobot dataset, which has the episodes it has)."""
+    """How many episodes the config's dataset lacks (0: it holds ``config.data.episodes`` or is LeRobot's)."""
     if lerobot.is_lerobot(config.data.dir):
         return 0
     data_dir = data_dir_of(config)
