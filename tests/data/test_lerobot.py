@@ -147,7 +147,7 @@ def test_bad_lerobot_input_names_the_file(tmp_path):
         list(lerobot.read_lerobot(root))
     info_path.write_text(json.dumps(meta))
     (root / "videos/observation.images.top/chunk-000/file-001.mp4").unlink()
-    with pytest.raises(ep.EpisodeError, match="file-001.mp4: has 0 of the 20 frames"):
+    with pytest.raises(ep.EpisodeError, match=r"file-001.mp4: has 0 of 20 frames \[64, 64, 3\] from 0.000 s"):
         list(lerobot.read_lerobot(root))
 
 
@@ -209,3 +209,20 @@ def test_our_episodes_written_as_lerobot_read_back_the_same(tmp_path):
     with pytest.raises(FileExistsError, match="exists"):
         lerobot.write_lerobot(back, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lerobot", "ours"]  # no temporary directory left
+
+
+def test_training_copy_is_made_once_and_follows_the_dataset(tmp_path):
+    root, data = make_v21(tmp_path / "ds"), tmp_path / "data"
+    assert lerobot.episode_dir(tmp_path / "ours", data) == tmp_path / "ours"  # not LeRobot: used as it is
+    copy = lerobot.episode_dir(root, data)
+    assert copy.parent == data and copy.name.startswith("lerobot_ds_")
+    infos = ep.validate_dataset(copy, ["top"], SIZE)
+    assert [i.length for i in infos] == list(LENGTHS) and not any(i.has_background for i in infos)
+    e1 = ep.read_episode(infos[1].path)
+    np.testing.assert_array_equal(e1.action, episode(1, LENGTHS[1])[1])
+    assert e1.attrs["control_hz"] == FPS and e1.attrs["lerobot_episode_index"] == 1
+    stamp = infos[0].path.stat().st_mtime_ns
+    assert lerobot.episode_dir(root, data) == copy and infos[0].path.stat().st_mtime_ns == stamp  # reused
+    (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "another task"}) + "\n")
+    changed = lerobot.episode_dir(root, data)
+    assert changed != copy and changed.is_dir() and sorted(p.name for p in data.iterdir()) == sorted([copy.name, changed.name])

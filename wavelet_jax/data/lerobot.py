@@ -30,10 +30,9 @@ from wavelet_jax.data import episodes as ep
 
 VERSIONS, INFO, CHUNKS_SIZE = ("v2.1", "v3.0"), "meta/info.json", 1000
 STATE, VELOCITY, ACTION, IMAGES = "observation.state", "observation.velocity", "action", "observation.images."
-TASKS_PANDAS = json.dumps({  # pandas' metadata of a DataFrame indexed by the task strings (LeRobot reads it so)
-    "index_columns": ["__index_level_0__"], "column_indexes": [], "columns": [
-        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-        {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]})
+TASKS_PANDAS = json.dumps({"index_columns": ["__index_level_0__"], "column_indexes": [], "columns": [  # index: task strings
+    {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+    {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]})
 V30_PATHS = ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
              "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
 
@@ -78,8 +77,7 @@ def _decode(path: Path, start: float, n: int, shape, fps: float) -> np.ndarray:
            "-frames:v", str(n), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"]
     r, size = subprocess.run(cmd, capture_output=True), int(np.prod(shape))
     if len(r.stdout) != size * n:
-        raise ep.EpisodeError(f"{path}: has {len(r.stdout) // size} of the {n} frames {tuple(shape)} from {start:.3f} s "
-                              f"that the episode needs {r.stderr.decode(errors='replace').strip()}")
+        raise ep.EpisodeError(f"{path}: has {len(r.stdout) // size} of {n} frames {shape} from {start:.3f} s: {r.stderr[-500:]}")
     return np.frombuffer(r.stdout, np.uint8).reshape(n, *shape)
 
 
@@ -157,9 +155,9 @@ def write_lerobot(episodes: Iterable[ep.Episode], out: str | os.PathLike, fps: f
             stats.append({k: _stats(np.asarray(v, np.float64)) for k, v in cols.items()}
                          | {IMAGES + c: _stats(x, image=True) for c, x in e.images.items()})
             video = {"chunk_index": 0, "file_index": 0, "from_timestamp": total / fps, "to_timestamp": (total + T) / fps}
-            rows.append({"episode_index": i, "tasks": [task], "length": T, "data/chunk_index": 0, "data/file_index": 0,
-                         "dataset_from_index": total, "dataset_to_index": total + T, "meta/episodes/chunk_index": 0,
-                         "meta/episodes/file_index": 0} | {f"videos/{IMAGES}{c}/{k}": v for c in e.images for k, v in video.items()}
+            rows.append({"episode_index": i, "tasks": [task], "length": T, "dataset_from_index": total, "dataset_to_index": total + T}
+                        | {f"{k}/{j}_index": 0 for k in ("data", "meta/episodes") for j in ("chunk", "file")}
+                        | {f"videos/{IMAGES}{c}/{k}": v for c in e.images for k, v in video.items()}
                         | {f"stats/{k}/{s}": v for k, st in stats[-1].items() for s, v in st.items()})
             for c, x in e.images.items():
                 if c not in videos:  # lossless H.264 yuv444p of the RGB frames sent to ffmpeg's stdin
@@ -181,11 +179,10 @@ def write_lerobot(episodes: Iterable[ep.Episode], out: str | os.PathLike, fps: f
                        .replace_schema_metadata({"pandas": TASKS_PANDAS}), tmp / "meta/tasks.parquet")
         (tmp / "meta/stats.json").write_text(json.dumps(
             {k: {s: v.tolist() for s, v in _pooled([x[k] for x in stats]).items()} for k in stats[0]}))
-        (tmp / INFO).write_text(json.dumps(
-            {"codebase_version": "v3.0", "robot_type": "aloha", "total_episodes": len(rows), "total_frames": total,
-             "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": 100,
-             "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{len(rows)}"},
-             "data_path": V30_PATHS[0], "video_path": V30_PATHS[1], "features": feats}, indent=1))
+        (tmp / INFO).write_text(json.dumps({"codebase_version": "v3.0", "robot_type": "aloha", "total_episodes": len(rows),
+            "total_frames": total, "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{len(rows)}"}, "data_path": V30_PATHS[0],
+            "video_path": V30_PATHS[1], "features": feats}, indent=1))
         os.replace(tmp, out)
     finally:
         for proc in videos.values():
@@ -210,6 +207,9 @@ def episode_dir(path: str | os.PathLike, root: str | os.PathLike = "data") -> Pa
                 ep.write_episode(ep.episode_path(tmp, i), qpos=e.qpos, qvel=e.qvel, action=e.action, images=e.images,
                                  attrs=e.attrs | {"lerobot_source": str(path.resolve())})
             os.replace(tmp, out)
+        except OSError:
+            if not out.is_dir():  # else another process made the same copy first
+                raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     return out
