@@ -1,14 +1,14 @@
 """Evaluate trained policies in the batched MJX simulator.
 
   python evaluate.py --workdir runs/insertion [--episodes 100] [--seeds all|0,3]
-      [--checkpoint best|latest|STEP] [--table-color white] [--wpm-occlusion 0.06:0.10]
+      [--checkpoint best|latest|STEP] [--table_color white] [--wpm_occlusion 0.06:0.10]
       [--video 4] [--out DIR]
   python evaluate.py --sweep 'runs/*' [--out runs/sweep]
   python evaluate.py --policy scripted --task insertion [--episodes 100] [--cameras none] [--recorder_seed 0]
 
 Writes eval.json, eval.md (per-stage success: mean +- std over seeds, 95% Wilson intervals),
 success.png and videos/episode_<i>.mp4 (with the reached stage overlaid) to --out (default
-<workdir>/eval/<checkpoint>). Every seed sees the same test episodes (spawns from --eval-seed).
+<workdir>/eval/<checkpoint>). Every seed sees the same test episodes (spawns from --eval_seed).
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ flags.DEFINE_string("task", None, "Task (required with --policy scripted; checke
 flags.DEFINE_integer("episodes", 100, "Test episodes per seed.")
 flags.DEFINE_string("seeds", "all", "Seed indices of the run to evaluate: all, or e.g. 0,3.")
 flags.DEFINE_string("checkpoint", "best", "best (best validation), latest, or a step number.")
-flags.DEFINE_string("table_color", None, "Table colour shift: default, black, purple or white.")
+flags.DEFINE_string("table_color", None, "Table colour of the test episodes: default, black, purple or white "
+                    "(the paper's shift: a run trained with env.table_color=('black','purple') tested on white).")
 flags.DEFINE_string("wpm_occlusion", None, "Square mask on the background image: area fraction LO:HI, e.g. 0.06:0.10.")
 flags.DEFINE_integer("video", 0, "Write MP4s of the first N episodes (first evaluated seed).")
 flags.DEFINE_string("out", None, "Output directory.")

@@ -117,7 +117,7 @@ def run_config(task: str) -> ml_collections.ConfigDict:
         dict(wpa_weight=losses.LAMBDA_WPA, rho_l=losses.RHO_L, rho_u=losses.RHO_U, kl_weight=10.0))
     c.data = ml_collections.ConfigDict(
         dict(
-            dir="",  # "" -> data/<task>_<H>x<W>_<cameras>
+            dir="",  # "" -> data/<task>_<H>x<W>_<cameras>[_<non-default recording settings>]
             episodes=100,  # demonstrations recorded (and used); validation split taken from them
             val_fraction=0.1,
             split_seed=0,
@@ -128,7 +128,9 @@ def run_config(task: str) -> ml_collections.ConfigDict:
             num_workers=2,
         )
     )
-    c.env = ml_collections.ConfigDict(dict(table_color="default", bg_occlusion=(0.0, 0.0)))
+    # envs.make overrides, for recording and evaluation. Table colours: names sampled per episode (the
+    # paper's table-colour shift trains on ("black", "purple")); "env.table_color=black" means ("black",).
+    c.env = ml_collections.ConfigDict(dict(table_color=("default",), bg_occlusion=(0.0, 0.0)))
     c.log_every = 100
     c.val_every = 2_000
     c.val_batches = 20  # 0 = the whole validation split
@@ -212,8 +214,8 @@ def set_path(c: ml_collections.ConfigDict, dotted: str, raw: str) -> None:
     except (ValueError, SyntaxError):
         value = raw  # a bare string
     old = node[parts[-1]]
-    if isinstance(old, tuple) and isinstance(value, list):
-        value = tuple(value)
+    if isinstance(old, tuple) and isinstance(value, (list, str)):
+        value = (value,) if isinstance(value, str) else tuple(value)
     if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     node[parts[-1]] = value

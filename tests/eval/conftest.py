@@ -2,7 +2,7 @@
 
 One smoke-trained workdir serves every test: the tiny Wavelet Policy (64x64 `top` images,
 EfficientNet-B0 background encoder at quarter width) trained for a few steps on the small synthetic
-dataset of the training tests, with short test episodes (``env.episode_length``) so that the
+dataset of the training tests, configured with the black and purple tables, with short test episodes (``env.episode_length``) so that the
 rollouts stay cheap on a CPU; compiling the rollout dominates these tests.
 """
 
@@ -18,6 +18,7 @@ EPISODE_LENGTH = 24  # control steps of a test episode (the task's own length is
 def smoke_config(data_dir):
     c = tiny_config(data_dir, num_steps=4, log_every=2, val_every=4, checkpoint_every=4)
     c.env.episode_length = EPISODE_LENGTH
+    c.env.table_color = ("black", "purple")  # the paper's table-colour shift: trained on these, tested on others
     return c
 
 

@@ -31,15 +31,16 @@ def test_evaluate_workdir_end_to_end(smoke_workdir, tmp_path):
     out = tmp_path / "eval"
     t0 = time.perf_counter()
     # 8 episodes in chunks of 3 (the last chunk padded), videos of the first 2.
+    # The run was configured with black and purple tables; its test episodes have a white one.
     r = evaluate_workdir(smoke_workdir, episodes=8, checkpoint="latest", video=2, out=out, batch_size=3,
-                         progress=False)
+                         progress=False, table_color="white")
     elapsed = time.perf_counter() - t0
     print(f"evaluate_workdir: 8 episodes x {EPISODE_LENGTH} steps in {elapsed:.1f} s (compile included)")
 
     saved = json.loads((out / "eval.json").read_text())
     assert saved["task"] == "transfer_cube" and saved["method"] == "wavelet"
     assert saved["episodes"] == 8 and saved["seeds"] == [0] and saved["step"] == 4
-    assert saved["checkpoint"] == "latest"
+    assert saved["checkpoint"] == "latest" and saved["table_color"] == "white"
     assert len(saved["seed_wall_time_s"]) == 1 and 0 < saved["seed_wall_time_s"][0] <= saved["wall_time_s"]
     assert saved["execution"]["mode"] == "ensemble" and saved["execution"]["k"] == pytest.approx(0.01)
     table = saved["table"]
@@ -227,7 +228,7 @@ def test_bad_input_errors(smoke_workdir, tmp_path, no_rollout):
     assert "'pink'" in err(table_color="pink") and "white" in err(table_color="pink")
     for bad in ("0.5:1.5", "-0.1:0.2", "0.2:0.1", "2", "0.1:abc", "0.1:0.2:0.3", "nan:0.1", (0.5, 2.0), (0.1,)):
         msg = err(wpm_occlusion=bad)
-        assert "--wpm-occlusion" in msg and str(bad if isinstance(bad, str) else tuple(bad)) in msg, msg
+        assert "--wpm_occlusion" in msg and str(bad if isinstance(bad, str) else tuple(bad)) in msg, msg
     assert "seed index 3" in err(seeds="0,3")
     assert "'a,b'" in err(seeds="a,b")
     assert "--episodes" in err(episodes=0)
@@ -355,7 +356,7 @@ def test_cli_reports_bad_input(smoke_workdir):
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300,
                        env=dict(os.environ, JAX_PLATFORMS="cpu"))
     assert p.returncode == 1, p.stderr
-    assert "error: --table-color 'pink'" in p.stderr
+    assert "error: --table_color 'pink'" in p.stderr
 
 
 # --------------------------------------------------------------------------------------------------

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import types
+from pathlib import Path
 
 import pytest
 
-from tests.train.common import LENGTHS, tiny_config, write_dataset
+from tests.train.common import LENGTHS, REPO, tiny_config, write_dataset
 from wavelet_jax.train import ConfigError
 
 
@@ -38,3 +40,43 @@ def test_missing_episodes_are_recorded_before_training(tmp_path, recorder):
     config.data.record_if_missing = False
     with pytest.raises(ConfigError, match="lacks 3 of config.data.episodes = 8 episodes, and config.data.record_if_missing"):
         train.record_missing(config)
+
+
+def test_recording_settings_name_the_dataset_and_reach_the_recorder(tmp_path, recorder, monkeypatch):
+    """The paper's table-colour shift: a run configured to train on black and purple tables records
+    its own demonstrations with those colours, never reusing the default colour's dataset."""
+    import train
+    from configs import common
+    from wavelet_jax.train.loop import data_dir_of
+
+    base = common.get_config("transfer_cube", "smoke")
+    assert data_dir_of(base).as_posix() == "data/transfer_cube_64x64_top"
+    shift = common.get_config("transfer_cube", "smoke,env.table_color=('black','purple')")
+    assert tuple(shift.env.table_color) == ("black", "purple")
+    assert data_dir_of(shift).as_posix() == "data/transfer_cube_64x64_top_table-black-purple"
+    one = common.get_config("transfer_cube", "smoke,env.table_color=white")
+    assert tuple(one.env.table_color) == ("white",)
+    names = {data_dir_of(c) for c in (
+        shift, one, common.get_config("transfer_cube", "smoke,env.table_color=('purple','black')"),
+        common.get_config("transfer_cube", "smoke,env.bg_occlusion=(0.06,0.1)"),
+        common.get_config("transfer_cube", "smoke,data.record_seed=3"), base)}
+    assert len(names) == 6, names  # every recording setting is part of the dataset's name
+
+    monkeypatch.chdir(tmp_path)
+    shift.data.record_if_missing = True
+    train.record_missing(shift)
+    (call,) = recorder
+    assert call["out"] == Path("data/transfer_cube_64x64_top_table-black-purple")
+    assert tuple(call["env_overrides"]["table_color"]) == ("black", "purple")
+
+
+def test_table_colors_from_the_command_line():
+    """``--config.env.table_color`` (train.py's config flag) takes one name or a tuple of them."""
+    code = ("import sys\nfrom absl import flags\nfrom ml_collections import config_flags\n"
+            "c = config_flags.DEFINE_config_file('config', None, lock_config=True)\nflags.FLAGS(sys.argv)\n"
+            "print(tuple(c.value.env.table_color))")
+    for arg, want in (("('black','purple')", "('black', 'purple')"), ("white", "('white',)")):
+        p = subprocess.run([sys.executable, "-c", code, f"--config={REPO / 'configs/transfer_cube.py'}:smoke",
+                            f"--config.env.table_color={arg}"], capture_output=True, text=True, cwd=REPO, timeout=120)
+        assert p.returncode == 0, p.stderr
+        assert p.stdout.strip() == want

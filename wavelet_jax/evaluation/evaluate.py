@@ -51,16 +51,16 @@ def parse_occlusion(text) -> tuple[float, float] | None:
     except (TypeError, ValueError):
         parts = []
     if isinstance(text, (tuple, list)) and len(parts) != 2 or not 1 <= len(parts) <= 2:
-        raise EvaluationError(f"--wpm-occlusion {shown}: expected LO:HI fractions, e.g. 0.06:0.10")
+        raise EvaluationError(f"--wpm_occlusion {shown}: expected LO:HI fractions, e.g. 0.06:0.10")
     lo, hi = parts[0], parts[-1]
     if not (0.0 <= lo <= hi <= 1.0):
-        raise EvaluationError(f"--wpm-occlusion {shown}: need 0 <= LO <= HI <= 1 (area fractions of the background image)")
+        raise EvaluationError(f"--wpm_occlusion {shown}: need 0 <= LO <= HI <= 1 (area fractions of the background image)")
     return lo, hi
 
 
 def _check_color(color: str | None) -> None:
     if color is not None and color not in _table_colors():
-        raise EvaluationError(f"--table-color {color!r} is not one of {_table_colors()}")
+        raise EvaluationError(f"--table_color {color!r} is not one of {_table_colors()}")
 
 
 def parse_execution(text: str) -> Execution:

@@ -49,11 +49,27 @@ class NonFiniteLossError(RuntimeError):
 
 
 def data_dir_of(config: ml_collections.ConfigDict) -> Path:
-    """``config.data.dir``, or (when empty) ``data/<task>_<H>x<W>_<cameras>``."""
+    """``config.data.dir``, or (when empty) ``data/<task>_<H>x<W>_<cameras>`` followed by every
+    recording setting that is not its default, so that demonstrations recorded under other settings
+    are never reused: table colours (``_table-black-purple``), background occlusion
+    (``_occlusion-0.06-0.1``), any other ``config.env`` override (``_episode_length-24``) and the
+    recorder's seed (``_seed-3``)."""
     if config.data.dir:
         return Path(config.data.dir)
     h, w = config.image_size
-    return Path("data") / f"{config.task}_{h}x{w}_{'-'.join(config.cameras)}"
+    name = f"{config.task}_{h}x{w}_{'-'.join(config.cameras)}"
+    env = config.env.to_dict()
+    colors = env.pop("table_color", "default")
+    colors = (colors,) if isinstance(colors, str) else tuple(colors)
+    if colors != ("default",):
+        name += "_table-" + "-".join(colors)
+    lo, hi = env.pop("bg_occlusion", (0.0, 0.0))
+    if hi > 0:
+        name += f"_occlusion-{lo:g}-{hi:g}"
+    name += "".join(f"_{k}-{v}" for k, v in sorted(env.items()))
+    if int(config.data.record_seed):
+        name += f"_seed-{int(config.data.record_seed)}"
+    return Path("data") / name
 
 
 def dataset_shortfall(config: ml_collections.ConfigDict) -> int:
