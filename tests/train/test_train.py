@@ -243,7 +243,7 @@ def test_unreadable_checkpoint_falls_back(run_s2, tmp_path, capsys):
         ("batch_size", -4, "config.batch_size"),
         ("image_size", (16, 16), "config.image_size"),
         ("horizon", 12, "config.horizon"),
-        ("cameras", ("top", "belly"), "unknown camera 'belly'"),
+        ("cameras", ("top", "top"), "names a camera twice"),
         ("max_train_seconds", -1.0, "config.max_train_seconds"),
         ("model.dtype", "float8", "dtype 'float8' is not one of"),
         ("data.episodes", 50, "lacks 45 of config.data.episodes = 50"),
@@ -257,6 +257,16 @@ def test_config_errors_before_any_work(data_dir, tmp_path, field, value, match):
     with pytest.raises(ConfigError, match=match):
         train_and_evaluate(cfg, wd)
     assert not wd.exists()
+
+
+def test_camera_names_are_checked_where_the_simulator_renders_them(data_dir):
+    from wavelet_jax.train.config import check_config
+
+    cfg = tiny_config(data_dir, cameras=("cam_high",))  # a recorded dataset's own camera
+    check_config(cfg)
+    for field, value in (("data.dir", ""), ("eval.every", 2)):  # recorded, or evaluated, in envs
+        with pytest.raises(ConfigError, match="unknown camera 'cam_high'"):
+            check_config(tiny_config(data_dir, cameras=("cam_high",), **{field: value}))
 
 
 def test_data_parallel_on_four_fake_devices_equals_one(data_dir, tmp_path):

@@ -49,7 +49,7 @@ def data(tmp_path_factory):
     d = write_dataset(tmp_path_factory.mktemp("variants_data"))
     kw = dict(val_fraction=0.2, split_seed=0, image_size=(64, 64))
     c = _config("smoke")
-    infos = pipeline.select_episodes(d, ("top",), "train", **kw)
+    infos = pipeline.select_episodes(d, ("top",), "train", val_fraction=0.2, split_seed=0)
     stats = load_or_compute_stats(d, [i.path for i in infos])
     ds = pipeline.make_dataset(d, ("top",), int(c.horizon), BATCH, split="train", **kw)
     batch = jax.tree.map(jnp.asarray, next(iter(ds)))

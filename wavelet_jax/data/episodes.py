@@ -4,14 +4,18 @@ One file per episode, ``episode_{i}.hdf5``::
 
     attrs:  sim = True (plus any extra attributes given to the writer)
     /observations/qpos              float32 [T, Dq]
-    /observations/qvel              float32 [T, Dq]
+    /observations/qvel              float32 [T, Dq]        (optional when reading)
     /observations/images/<cam>      uint8   [T, H, W, 3]   chunked one frame per chunk
+                                    or uint8 [T, L]        JPEG bytes zero-padded to L (ALOHA's compressed
+                                                           recordings, with /compress_len and attr compress)
     /action                         float32 [T, Da]
     ours only:
     /observations/background/<cam>  uint8   [H, W, 3]      object-free image (World Prior Memory)
     /spawn                          group of arrays (object poses), attrs seed, task
 
 ACT's own files have no background group and no spawn; readers fall back to the first frame.
+Other keys (``/observations/effort``, ``/compress_len``, ...) are ignored. Frames of any size are
+read at the size asked for (``read_frames``: JPEG decoding and resizing happen there only).
 
 Files are written atomically (``atomic_path``: a crash leaves no file or a complete one). Every
 reading problem raises ``EpisodeError`` naming the file and the problem.
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import os
 import re
 import uuid
@@ -31,6 +36,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from PIL import Image
 
 EPISODE_PATTERN = re.compile(r"^episode_(\d+)\.hdf5$")
 # Temporary files start with a dot, so neither this module nor ACT's `episode_*.hdf5` globbing
@@ -78,6 +84,41 @@ def _check_vector_series(name: str, x: Any, path: Path, T: int | None) -> np.nda
         bad = np.argwhere(~np.isfinite(x))[0]
         raise EpisodeError(f"{path}: {name} is not finite (first at t={bad[0]}, dim {bad[1]})")
     return x
+
+
+def fit_image(image: Any, size: Sequence[int], what: str = "image") -> np.ndarray:
+    """uint8 [h, w, 3] at ``size`` (H, W): as it is, or resized by Pillow's bilinear filter
+    (antialiased when shrinking)."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"{what}: expected uint8 [H, W, 3], got {image.dtype} {list(image.shape)}")
+    if image.shape[:2] == tuple(size):
+        return image
+    return np.asarray(Image.fromarray(image).resize((int(size[1]), int(size[0])), Image.Resampling.BILINEAR))
+
+
+def read_frames(d: h5py.Dataset, t: int | slice, size: Sequence[int] | None = None) -> np.ndarray:
+    """Frame(s) ``t`` of an image dataset -> uint8 [(n,) H, W, 3] at ``size`` (default: as stored).
+
+    Stored frames [T, H, W, 3], or JPEG bytes [T, L] zero-padded after each image's end marker (the
+    ALOHA recorder's ``cv2.imencode`` of the camera's RGB array, read as BGR): decoded by Pillow,
+    channels reversed as ``cv2.imdecode`` returns them. A frame that does not decode raises
+    ``EpisodeError`` naming the file, the dataset and the frame.
+    """
+    x = d[t]
+    if d.ndim == 4 and (size is None or x.shape[-3:-1] == tuple(size)):
+        return x
+    frames = x.reshape((-1,) + x.shape[-(3 if d.ndim == 4 else 1):])
+    if d.ndim == 2:
+        first, decoded = (t.indices(d.shape[0])[0] if isinstance(t, slice) else t), []
+        for i, b in enumerate(frames):
+            try:
+                decoded.append(np.asarray(Image.open(io.BytesIO(b.tobytes())).convert("RGB"))[..., ::-1])
+            except (OSError, ValueError) as e:
+                raise EpisodeError(f"{d.file.filename}: '{d.name}' frame {first + i} is not a JPEG image ({e})") from e
+        frames = decoded
+    out = np.stack([fit_image(f, size or f.shape[:2], f"{d.file.filename}: '{d.name}'") for f in frames])
+    return out if isinstance(t, slice) else out[0]
 
 
 def _fsync(path: Path) -> None:
@@ -250,7 +291,7 @@ class EpisodeInfo:
     qpos_dim: int
     action_dim: int
     cameras: tuple[str, ...]  # cameras present in the file
-    image_size: tuple[int, int]  # (H, W), shared by all cameras checked
+    image_size: tuple[int, int]  # (H, W) as stored, of the first camera checked
     has_background: bool
 
     @property
@@ -272,11 +313,10 @@ def _validate_open(
     f: h5py.File,
     path: Path,
     cameras: Sequence[str] | None,
-    image_size: tuple[int, int] | None,
     episode_length: int | None,
 ) -> EpisodeInfo:
     series = {}
-    for key in (QPOS, QVEL, ACTION):
+    for key in (QPOS, QVEL, ACTION) if QVEL in f else (QPOS, ACTION):
         d = _get(f, key, path)
         if d.ndim != 2:
             raise EpisodeError(f"{path}: '/{key}' has shape {d.shape}, expected [T, D]")
@@ -306,28 +346,24 @@ def _validate_open(
         raise EpisodeError(
             f"{path}: camera(s) {missing} not in the file; it has cameras {sorted(present)}"
         )
-    size = tuple(image_size) if image_size is not None else None
+    size = None
     for cam in wanted:
         d = _get(f, f"{IMAGES}/{cam}", path)
         if d.dtype != np.uint8:
             raise EpisodeError(f"{path}: images of camera '{cam}' have dtype {d.dtype}, expected uint8")
-        if d.ndim != 4 or d.shape[-1] != 3:
-            raise EpisodeError(f"{path}: images of camera '{cam}' have shape {d.shape}, expected [T, H, W, 3]")
+        if d.ndim != 2 and (d.ndim != 4 or d.shape[-1] != 3):
+            raise EpisodeError(f"{path}: '/{IMAGES}/{cam}' has shape {d.shape}, expected frames [T, H, W, 3] "
+                               "or JPEG bytes [T, L]")
         if d.shape[0] != T:
             raise EpisodeError(
                 f"{path}: mismatched lengths: camera '{cam}' has {d.shape[0]} frames, '/{QPOS}' has {T} steps"
             )
-        if size is None:
-            size = tuple(d.shape[1:3])
-        elif tuple(d.shape[1:3]) != size:
-            raise EpisodeError(
-                f"{path}: images of camera '{cam}' are {d.shape[1]}x{d.shape[2]}, expected {size[0]}x{size[1]}"
-            )
-        # Reading the last frame catches data cut off after the header was written.
+        # Reading (decoding) the last frame catches data cut off after the header was written.
         try:
-            d[T - 1]
+            last = read_frames(d, T - 1)
         except OSError as e:
             raise EpisodeError(f"{path}: cannot read frame {T - 1} of camera '{cam}' (corrupt file?): {e}") from e
+        size = size or last.shape[:2]
 
     has_bg = BACKGROUND in f
     if has_bg:
@@ -338,10 +374,8 @@ def _validate_open(
                     f"{path}: camera '{cam}' has no background image; '/{BACKGROUND}' has {sorted(bg.keys())}"
                 )
             d = _get(f, f"{BACKGROUND}/{cam}", path)
-            if d.dtype != np.uint8 or d.shape != (*size, 3):
-                raise EpisodeError(
-                    f"{path}: background of camera '{cam}' is {d.dtype} {d.shape}, expected uint8 {(*size, 3)}"
-                )
+            if d.dtype != np.uint8 or d.ndim != 3 or d.shape[-1] != 3:
+                raise EpisodeError(f"{path}: background of camera '{cam}' is {d.dtype} {d.shape}, expected uint8 [H, W, 3]")
     return EpisodeInfo(
         path=path,
         length=T,
@@ -356,45 +390,41 @@ def _validate_open(
 def validate_episode(
     path: str | os.PathLike,
     cameras: Sequence[str] | None = None,
-    image_size: tuple[int, int] | None = None,
     episode_length: int | None = None,
 ) -> EpisodeInfo:
     """Checks one episode file; returns its ``EpisodeInfo`` or raises ``EpisodeError``.
 
-    Checks: readable hdf5; keys; dtypes; qpos, qvel, action and every checked camera have the same
-    number of steps T > 0 (and T == ``episode_length`` if given); qpos, qvel and action finite;
-    every camera of ``cameras`` (default: all in the file) present, uint8 [T, H, W, 3] with
-    (H, W) == ``image_size`` (default: the first camera's size); background images, when the file
-    has a background group, present for every checked camera with the same size.
+    Checks: readable hdf5; keys; dtypes; qpos, action, qvel (if present) and every checked camera
+    have the same number of steps T > 0 (and T == ``episode_length`` if given); qpos, qvel and
+    action finite; every camera of ``cameras`` (default: all in the file) present as uint8 frames
+    [T, H, W, 3] or JPEG bytes [T, L] whose last frame reads (decodes); background images, when
+    the file has a background group, uint8 [H, W, 3] for every checked camera. ``image_size`` of
+    the result is the first checked camera's stored size.
     """
     path = Path(path)
     with open_episode(path) as f:
-        return _validate_open(f, path, cameras, image_size, episode_length)
+        return _validate_open(f, path, cameras, episode_length)
 
 
 def validate_dataset(
     data_dir: str | os.PathLike,
     cameras: Sequence[str] | None = None,
-    image_size: tuple[int, int] | None = None,
     episode_length: int | None = None,
 ) -> list[EpisodeInfo]:
-    """Validates every episode of ``data_dir`` (numeric order) and their mutual consistency.
-
-    All episodes must share qpos/action dimensions and the image size (the first episode's when
-    ``image_size`` is None). Raises ``EpisodeError`` on the first problem, naming the file.
+    """Validates every episode of ``data_dir`` (numeric order) and their mutual consistency: all
+    share qpos/action dimensions (images of any size are resized by their readers). Raises
+    ``EpisodeError`` on the first problem, naming the file.
     """
     infos = []
     for path in list_episodes(data_dir):
-        info = validate_episode(path, cameras, image_size, episode_length)
+        info = validate_episode(path, cameras, episode_length)
         if infos:
             ref = infos[0]
-            for field in ("qpos_dim", "action_dim", "image_size"):
+            for field in ("qpos_dim", "action_dim"):
                 if getattr(info, field) != getattr(ref, field):
                     raise EpisodeError(
                         f"{path}: {field} is {getattr(info, field)}, but {ref.name} has {getattr(ref, field)}"
                     )
-        else:
-            image_size = info.image_size
         infos.append(info)
     return infos
 
@@ -403,12 +433,13 @@ def validate_dataset(
 class Episode:
     """A whole episode in memory.
 
-    qpos/qvel [T, Dq] f32, action [T, Da] f32, images camera -> uint8 [T, H, W, 3], background
+    qpos/qvel [T, Dq] f32 (qvel None where the file has none), action [T, Da] f32, images camera ->
+    uint8 [T, H, W, 3] (JPEG frames decoded), background
     camera -> uint8 [H, W, 3] as stored (None for ACT files), spawn name -> array, seed, task, attrs.
     """
 
     qpos: np.ndarray
-    qvel: np.ndarray
+    qvel: np.ndarray | None
     action: np.ndarray
     images: dict[str, np.ndarray]
     background: dict[str, np.ndarray] | None
@@ -432,7 +463,7 @@ def read_episode(path: str | os.PathLike, cameras: Sequence[str] | None = None) 
     """Validates and reads a whole episode (all cameras by default) into memory."""
     path = Path(path)
     with open_episode(path) as f:
-        _validate_open(f, path, cameras, None, None)
+        _validate_open(f, path, cameras, None)
         cams = tuple(cameras) if cameras is not None else tuple(f[IMAGES].keys())
         spawn, seed, task = None, None, None
         if SPAWN in f:
@@ -442,9 +473,9 @@ def read_episode(path: str | os.PathLike, cameras: Sequence[str] | None = None) 
             task = str(g.attrs["task"]) if "task" in g.attrs else None
         return Episode(
             qpos=f[QPOS][()].astype(np.float32),
-            qvel=f[QVEL][()].astype(np.float32),
+            qvel=f[QVEL][()].astype(np.float32) if QVEL in f else None,
             action=f[ACTION][()].astype(np.float32),
-            images={c: f[f"{IMAGES}/{c}"][()] for c in cams},
+            images={c: read_frames(f[f"{IMAGES}/{c}"], slice(None)) for c in cams},
             background={c: f[f"{BACKGROUND}/{c}"][()] for c in cams} if BACKGROUND in f else None,
             spawn=spawn,
             seed=seed,

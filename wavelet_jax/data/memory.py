@@ -35,18 +35,17 @@ def load_arrays(
 ) -> dict[str, np.ndarray]:
     """Reads the episodes of ``split`` into stacked arrays (same split as the grain pipeline).
 
-    Returns (E episodes, Tm = longest length, C cameras):
+    Returns (E episodes, Tm = longest length, C cameras; images at ``image_size``, default the first
+    episode's):
       images uint8 [E, Tm, C, H, W, 3] (zeros past each length), qpos f32 [E, Tm, Dq],
       actions f32 [E, Tm, Da], lengths int32 [E], and the backgrounds (stored background or first
       frame) as the distinct ones, background_unique uint8 [U, C, H, W, 3], with background_index
       int32 [E]: episode e's is ``background_unique[background_index[e]]``.
     Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
     """
-    infos = pipeline.select_episodes(
-        data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed, image_size=image_size
-    )
+    infos = pipeline.select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed)
     E, Tm, C = len(infos), max(i.length for i in infos), len(cameras)
-    H, W = infos[0].image_size
+    H, W = image_size or infos[0].image_size
     nbytes = E * Tm * C * H * W * 3
     if max_bytes is not None and nbytes > max_bytes:
         raise MemoryError(
@@ -66,9 +65,9 @@ def load_arrays(
             out["qpos"][e, :T] = f[ep.QPOS][()]
             out["actions"][e, :T] = f[ep.ACTION][()]
             for c, cam in enumerate(cameras):
-                out["images"][e, :T, c] = f[f"{ep.IMAGES}/{cam}"][()]
+                out["images"][e, :T, c] = ep.read_frames(f[f"{ep.IMAGES}/{cam}"], slice(None), (H, W))
                 if info.has_background:
-                    background[e, c] = f[f"{ep.BACKGROUND}/{cam}"][()]
+                    background[e, c] = ep.fit_image(f[f"{ep.BACKGROUND}/{cam}"][()], (H, W))
                 else:  # ACT's files: first frame, as the grain source does
                     background[e, c] = out["images"][e, 0, c]
     out["background_unique"], out["background_index"] = distinct_backgrounds(background)

@@ -76,12 +76,11 @@ def select_episodes(
     *,
     val_fraction: float = 0.2,
     split_seed: int = 0,
-    image_size: tuple[int, int] | None = None,
 ) -> list[ep.EpisodeInfo]:
     """Validates every episode of ``data_dir`` and returns those of ``split`` ("train", "val", "all")."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    infos = ep.validate_dataset(data_dir, cameras, image_size)
+    infos = ep.validate_dataset(data_dir, cameras)
     if split == "all":
         return infos
     train, val = split_episodes(infos, val_fraction, split_seed)
@@ -94,22 +93,23 @@ def select_episodes(
 class _OpenEpisode:
     """Per-process handles and small arrays of one episode."""
 
-    def __init__(self, info: ep.EpisodeInfo, cameras: Sequence[str]):
+    def __init__(self, info: ep.EpisodeInfo, cameras: Sequence[str], size: tuple[int, int]):
         self.file = h5py.File(info.path, "r")
+        self.size = size
         try:
             self.frames = [self.file[f"{ep.IMAGES}/{c}"] for c in cameras]
-            # Unfiltered one-frame chunks (ACT's and our default layout) are read as raw chunk
-            # bytes, about twice as fast as h5py's selection machinery.
-            frame_chunk = (1, *info.image_size, 3)
+            # Unfiltered one-frame chunks (ACT's and our default layout) at the size read are read
+            # as raw chunk bytes, about twice as fast as h5py's selection machinery.
+            frame_chunk = (1, *size, 3)
             self.raw = [
                 d.chunks == frame_chunk and d.id.get_create_plist().get_nfilters() == 0 for d in self.frames
             ]
             self.qpos = self.file[ep.QPOS][()].astype(np.float32)
             self.action = self.file[ep.ACTION][()].astype(np.float32)
             if info.has_background:
-                bg = [self.file[f"{ep.BACKGROUND}/{c}"][()] for c in cameras]
+                bg = [ep.fit_image(self.file[f"{ep.BACKGROUND}/{c}"][()], size) for c in cameras]
             else:  # ACT's files: the first rollout frame stands in for the background (paper, Sec. 3)
-                bg = [d[0] for d in self.frames]
+                bg = [ep.read_frames(d, 0, size) for d in self.frames]
             self.background = np.stack(bg)
         except BaseException:
             self.file.close()
@@ -121,7 +121,7 @@ class _OpenEpisode:
             _, buf = self.frames[c].id.read_direct_chunk((t, 0, 0, 0))
             out[...] = np.frombuffer(buf, np.uint8).reshape(out.shape)
         else:
-            out[...] = self.frames[c][t]
+            out[...] = ep.read_frames(self.frames[c], t, self.size)
 
     def close(self):
         self.file.close()
@@ -133,7 +133,8 @@ class EpisodeSource:
     ``source[i]`` is one sample dict (see the module docstring, without the batch axis). The flat
     index runs over episodes in the given order, then t. hdf5 handles are opened lazily in the
     process that reads (never inherited across fork/spawn), at most ``max_open_files`` at a time,
-    together with each open episode's qpos, actions and background images.
+    together with each open episode's qpos, actions and background images. Images are read at
+    ``image_size`` (default: the first episode's stored size; ``episodes.read_frames``).
     """
 
     def __init__(
@@ -142,6 +143,7 @@ class EpisodeSource:
         cameras: Sequence[str],
         horizon: int,
         max_open_files: int = 64,
+        image_size: tuple[int, int] | None = None,
     ):
         if not infos:
             raise ValueError("EpisodeSource needs at least one episode")
@@ -155,6 +157,7 @@ class EpisodeSource:
         self.cameras = tuple(cameras)
         self.horizon = int(horizon)
         self.max_open_files = int(max_open_files)
+        self.image_size = tuple(image_size or self.infos[0].image_size)
         self.lengths = np.array([i.length for i in self.infos], np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])
         digest = hashlib.sha256(
@@ -209,7 +212,7 @@ class EpisodeSource:
             self._open.move_to_end(e)
             return entry
         try:
-            entry = _OpenEpisode(self.infos[e], self.cameras)
+            entry = _OpenEpisode(self.infos[e], self.cameras, self.image_size)
         except (OSError, KeyError) as err:
             raise ep.EpisodeError(f"{self.infos[e].path}: failed to read while loading: {err}") from err
         self._open[e] = entry
@@ -220,7 +223,7 @@ class EpisodeSource:
 
     def read(self, pairs: Sequence[tuple[int, int]]) -> dict[str, np.ndarray]:
         """The batch dict of (episode position, t) pairs, read straight into the batch arrays."""
-        B, C, (H, W), first = len(pairs), len(self.cameras), self.infos[0].image_size, self.infos[0]
+        B, C, (H, W), first = len(pairs), len(self.cameras), self.image_size, self.infos[0]
         out = {
             "images": np.empty((B, C, H, W, 3), np.uint8),
             "background": np.empty((B, C, H, W, 3), np.uint8),
@@ -290,10 +293,8 @@ def make_source(
     max_open_files: int = 64,
 ) -> EpisodeSource:
     """The validated ``EpisodeSource`` of one split."""
-    infos = select_episodes(
-        data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed, image_size=image_size
-    )
-    return EpisodeSource(infos, cameras, horizon, max_open_files)
+    infos = select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed)
+    return EpisodeSource(infos, cameras, horizon, max_open_files, image_size)
 
 
 def make_dataset(
@@ -325,7 +326,8 @@ def make_dataset(
       split: "train" (infinite, reshuffled each epoch), "val" (one pass, fixed order that depends
         only on ``split_seed``) or "all" (like train, over every episode).
       val_fraction, split_seed: the episode split (see ``split_episodes``).
-      image_size: expected (H, W); None takes the first episode's and requires all to match.
+      image_size: (H, W) the images are read at (resized where stored otherwise); None: the first
+        episode's.
       num_workers: worker processes (grain ``mp_prefetch``, spawned); 0 reads in this process.
       read_threads, prefetch_batches: threads and buffered batches per process.
       max_open_files: per-process cap on open hdf5 files.

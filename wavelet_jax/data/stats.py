@@ -186,13 +186,10 @@ def load_split_stats(
     *,
     val_fraction: float = 0.2,
     split_seed: int = 0,
-    image_size: tuple[int, int] | None = None,
     on_change: str = "recompute",
 ) -> NormStats:
     """``load_or_compute_stats`` over the training split that the pipeline uses for these arguments."""
     from wavelet_jax.data import pipeline  # grain is not needed by the rest of this module
 
-    train = pipeline.select_episodes(
-        data_dir, cameras, "train", val_fraction=val_fraction, split_seed=split_seed, image_size=image_size
-    )
+    train = pipeline.select_episodes(data_dir, cameras, "train", val_fraction=val_fraction, split_seed=split_seed)
     return load_or_compute_stats(data_dir, [i.path for i in train], on_change=on_change)

@@ -23,31 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wavelet_jax.deploy import Execution, ensemble_step, execution_of, predict_chunk
 from wavelet_jax.models.xla import compile_options
 
 __all__ = ["Execution", "PolicyController", "execution_of", "make_env", "make_rollout", "run_episodes",
            "TrainingEvaluator"]
-
-
-@dataclasses.dataclass(frozen=True)
-class Execution:
-    mode: str = "ensemble"  # ensemble | chunk
-    k: float = 0.01  # temporal-ensembling decay
-    chunk_steps: int = 10  # actions executed per query in chunk mode
-
-    def __post_init__(self):
-        if self.mode not in ("ensemble", "chunk"):
-            raise ValueError(f"execution mode must be 'ensemble' or 'chunk', got {self.mode!r}")
-        if self.mode == "chunk" and self.chunk_steps < 1:
-            raise ValueError(f"chunk_steps must be >= 1, got {self.chunk_steps}")
-        if self.k < 0:
-            raise ValueError(f"ensembling k must be >= 0, got {self.k}")
-
-
-def execution_of(config) -> Execution:
-    """The execution of a run config's ``eval`` section."""
-    ev = config.eval
-    return Execution(mode=ev.execution, k=float(ev.ensemble_k), chunk_steps=int(ev.chunk_steps))
 
 
 def make_env(config, **overrides):
@@ -82,16 +62,14 @@ class PolicyController:
 
     def query(self, variables, memory, states, t):
         images = stack_cameras(states.obs["images"], self.cameras)
-        qpos = self.stats.normalize_qpos(states.obs["qpos"])
-        chunk = self.pdef.act(variables, images, qpos, memory)
-        return self.stats.unnormalize_actions(chunk)
+        return predict_chunk(self.pdef, self.stats, variables, memory, images, states.obs["qpos"])
 
 
 def make_rollout(env, controller, execution: Execution, num_steps: int | None = None, video_episodes: int = 0):
     """-> jitted ``rollout(params, keys[N]) -> dict`` with per-episode results:
 
     ``stages`` bool [N, 3] (reached at any step), ``max_reward`` [N], ``stage_curve`` bool [T, N, 3]
-    (cumulative stages after each step) and, if ``video_episodes`` > 0, ``frames`` uint8
+    (cumulative stages after each step), ``actions`` [T, N, D] (those executed) and, if ``video_episodes`` > 0, ``frames`` uint8
     [T, V, C, H, W, 3] of the first V episodes (all env cameras, in ``env.camera_names`` order).
     """
     T = int(num_steps or env.episode_length)
@@ -116,14 +94,10 @@ def make_rollout(env, controller, execution: Execution, num_steps: int | None = 
 
             def body(carry, t):
                 states, acc_w, acc_a = carry
-                chunk = controller.query(params, cstate, states, t).astype(jnp.float32)
-                w = jnp.exp(-execution.k * t.astype(jnp.float32))
-                acc_w = acc_w + w
-                acc_a = acc_a + w * chunk
-                action = acc_a[:, 0] / acc_w[:, 0:1]
+                chunk = controller.query(params, cstate, states, t)
+                action, acc_w, acc_a = ensemble_step(acc_w, acc_a, chunk, t, execution.k)
                 states = step(states, action)
-                shift = lambda x: jnp.concatenate([x[:, 1:], jnp.zeros_like(x[:, :1])], axis=1)  # noqa: E731
-                return (states, shift(acc_w), shift(acc_a)), record(states)
+                return (states, acc_w, acc_a), dict(record(states), actions=action)
 
             (states, _, _), outs = jax.lax.scan(body, (states, acc_w, acc_a), jnp.arange(T))
         else:
@@ -135,7 +109,7 @@ def make_rollout(env, controller, execution: Execution, num_steps: int | None = 
 
                 def inner(states, j):
                     states = step(states, chunk[:, j])
-                    return states, record(states)
+                    return states, dict(record(states), actions=chunk[:, j])
 
                 return jax.lax.scan(inner, states, jnp.arange(n_exec))
 
@@ -145,6 +119,7 @@ def make_rollout(env, controller, execution: Execution, num_steps: int | None = 
             "stages": outs["stages"].any(axis=0),
             "max_reward": outs["reward"].max(axis=0),
             "stage_curve": outs["stages"],
+            "actions": outs["actions"],
         }
         if V:
             result["frames"] = outs["frames"]

@@ -28,7 +28,8 @@ def _positive(config, name: str) -> None:
 
 
 def check_config(config: ml_collections.ConfigDict) -> None:
-    """Raises ``ConfigError`` naming the field for: unknown task, policy or camera, non-positive
+    """Raises ``ConfigError`` naming the field for: unknown task, policy or camera (of a simulated
+    dataset or evaluation), non-positive
     sizes and rates, an image size the model cannot take, a horizon not divisible by 2**S."""
     if config.task not in TASKS:
         raise ConfigError(f"config.task = {config.task!r} is not a known task; choose one of {tuple(TASKS)}")
@@ -37,9 +38,11 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     cams = tuple(config.cameras)
     if not cams:
         raise ConfigError("config.cameras is empty; name at least one of " + ", ".join(CAMERAS))
+    simulated = not config.data.dir or int(config.eval.every) > 0  # recorded or evaluated in envs
     for c in cams:
-        if c not in CAMERAS:
-            raise ConfigError(f"config.cameras contains unknown camera {c!r}; known: {CAMERAS}")
+        if simulated and c not in CAMERAS:
+            raise ConfigError(f"config.cameras contains unknown camera {c!r}; known: {CAMERAS} (the dataset "
+                              "of a config.data.dir, trained without rollouts, may name its own)")
     if len(set(cams)) != len(cams):
         raise ConfigError(f"config.cameras {cams} names a camera twice")
     for name in ("batch_size", "num_steps", "num_seeds", "horizon", "optim.lr", "data.episodes"):

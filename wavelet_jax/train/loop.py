@@ -217,7 +217,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     data_dir = data_dir_of(config)
     # Where a command's time goes (summary.json "timing_s").
     timing = {"data_s": time.time() - t_start}
-    train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
+    train_infos = pipeline.select_episodes(data_dir, cameras, "train", val_fraction=float(config.data.val_fraction),
+                                           split_seed=int(config.data.split_seed))
     stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
     write_config(workdir, config, stats, seeds)
 
