@@ -47,8 +47,8 @@ def test_act_file_reads_with_first_frame_background(tmp_path):
     e = ep.read_episode(path)
     assert e.background is None and e.spawn is None and e.seed is None
     np.testing.assert_array_equal(e.background_or_first_frame()["top"], images["top"][0])
-    info = ep.validate_episode(path, ["top"], (32, 32))
-    assert not info.has_background and info.length == 15
+    info = ep.validate_episode(path, ["top"])
+    assert not info.has_background and info.length == 15 and info.image_size == (32, 32)
     np.testing.assert_array_equal(e.action, action)
 
 
@@ -147,8 +147,6 @@ def _corrupt(path, how):
     with h5py.File(path, "a") as f:
         if how == "missing_action":
             del f["action"]
-        elif how == "missing_qvel":
-            del f["observations/qvel"]
         elif how == "short_action":
             a = f["action"][:-2]
             del f["action"]
@@ -161,8 +159,8 @@ def _corrupt(path, how):
             f["action"][3, 5] = np.nan
         elif how == "inf_qpos":
             f["observations/qpos"][7, 0] = np.inf
-        elif how == "small_images":
-            x = f["observations/images/top"][:, :16]
+        elif how == "gray_images":
+            x = f["observations/images/top"][..., 0]
             del f["observations/images/top"]
             f["observations/images/top"] = x
         elif how == "float_images":
@@ -184,12 +182,11 @@ def _corrupt(path, how):
 
 BAD_CASES = {
     "missing_action": r"missing key '/action'",
-    "missing_qvel": r"missing key '/observations/qvel'",
     "short_action": r"mismatched lengths: '/action' has 10 steps, '/observations/qpos' has 12",
     "short_images": r"mismatched lengths: camera 'top' has 11 frames",
     "nan_action": r"non-finite value \(NaN/inf\) in '/action' at t=3, dim 5",
     "inf_qpos": r"non-finite value \(NaN/inf\) in '/observations/qpos' at t=7, dim 0",
-    "small_images": r"images of camera 'top' are 16x32, expected 32x32",
+    "gray_images": r"'/observations/images/top' has shape \(12, 32, 32\), expected frames \[T, H, W, 3\] or JPEG",
     "float_images": r"images of camera 'top' have dtype float32, expected uint8",
     "wrong_camera": r"camera\(s\) \['top'\] not in the file; it has cameras \['front'\]",
     "background_missing_camera": r"camera 'top' has no background image",
@@ -202,7 +199,7 @@ def test_bad_file_raises_naming_file_and_problem(tmp_path, how):
     paths = write_synthetic(tmp_path, (12, 12, 12))
     _corrupt(paths[1], how)
     with pytest.raises(ep.EpisodeError, match=BAD_CASES[how]) as info:
-        ep.validate_dataset(tmp_path, ["top"], (32, 32))
+        ep.validate_dataset(tmp_path, ["top"])
     assert str(paths[1]) in str(info.value)
 
 
@@ -234,10 +231,17 @@ def test_missing_or_empty_directory(tmp_path):
 
 def test_dataset_consistency_across_files(tmp_path):
     write_synthetic(tmp_path, (10, 10), size=(32, 32))
-    write_synthetic(tmp_path, (10,), size=(24, 32), first=2)
-    with pytest.raises(ep.EpisodeError, match=r"episode_2.hdf5: images of camera 'top' are 24x32, expected 32x32"):
+    write_synthetic(tmp_path, (10,), size=(24, 32), first=2)  # another size: read at the configured one
+    assert [i.image_size for i in ep.validate_dataset(tmp_path, ["top"])] == [(32, 32), (32, 32), (24, 32)]
+    with h5py.File(tmp_path / "episode_1.hdf5", "a") as f:
+        del f["observations/qvel"]  # optional
+    ep.validate_dataset(tmp_path, ["top"])
+    write_synthetic(tmp_path, (10,), first=3)
+    with h5py.File(tmp_path / "episode_3.hdf5", "a") as f:
+        a = f["action"][:, :7]
+        del f["action"]
+        f["action"] = a
+    with pytest.raises(ep.EpisodeError, match=r"episode_3.hdf5: action_dim is 7, but episode_0.hdf5 has 14"):
         ep.validate_dataset(tmp_path, ["top"])
-    with pytest.raises(ep.EpisodeError, match=r"episode_0.hdf5: images of camera 'top' are 32x32, expected 24x32"):
-        ep.validate_dataset(tmp_path, ["top"], image_size=(24, 32))
     with pytest.raises(ep.EpisodeError, match=r"episode_0.hdf5: episode has 10 steps, expected 11"):
         ep.validate_episode(tmp_path / "episode_0.hdf5", episode_length=11)

@@ -20,7 +20,7 @@ def test_files_have_act_layout_and_replay_info(recorded):
     assert summary["episodes"] == 2 and summary["written"] == 2
     assert summary["attempts"] >= 2 and 0 < summary["success_rate"] <= 1
     assert set(summary["stage_success_rate"]) == {"Touch", "Lift", "Transfer"}
-    infos = E.validate_dataset(out, cameras=("top",), image_size=(32, 32), episode_length=160)
+    infos = E.validate_dataset(out, cameras=("top",), episode_length=160)
     assert [i.name for i in infos] == ["episode_0.hdf5", "episode_1.hdf5"]
     env = envs.make("transfer_cube", render=False)
     attempts = []
