@@ -2,7 +2,7 @@
 
 Layers, lowest first: envs (the world) <- wavelet_jax.cli (value parsers) <- wavelet_jax.data <-
 the models (wavelet_jax.models, wavelets, losses) <- policy definitions and checkpoints
-(wavelet_jax.policies, flat, checkpoint) <- wavelet_jax.train and wavelet_jax.evaluation (which
+(wavelet_jax.policies, flat, checkpoint, deploy) <- wavelet_jax.train and wavelet_jax.evaluation (which
 do not import each other) <- configs <- the command lines (train.py, evaluate.py, wavelet_jax.summary,
 bench). Every import counts, also one inside a function.
 """
@@ -29,6 +29,7 @@ LAYERS = (
     ("wavelet_jax.policies", 4),
     ("wavelet_jax.flat", 4),
     ("wavelet_jax.checkpoint", 4),
+    ("wavelet_jax.deploy", 4),
     ("wavelet_jax.train", 5),
     ("wavelet_jax.evaluation", 5),
     ("configs", 6),
@@ -55,7 +56,8 @@ def is_project(name: str) -> bool:
     return name.split(".")[0] in {"envs", "wavelet_jax", "configs", "bench", "train", "evaluate"}
 
 
-EXACT = {"wavelet_jax": 1}  # the package itself (re-exports nothing)
+# The package itself: it re-exports wavelet_jax.deploy's load_policy (imported on first use).
+EXACT = {"wavelet_jax": 4}
 
 
 def layer(name: str) -> int | None:
