@@ -10,6 +10,7 @@ import pytest
 import wavelet_jax
 from wavelet_jax import checkpoint
 from wavelet_jax.data.episodes import fit_image
+from wavelet_jax.deploy import Execution, predict_chunk
 from wavelet_jax.evaluation.harness import PolicyController, episode_keys, execution_of, make_env, make_rollout
 
 
@@ -33,9 +34,10 @@ def test_step_api_gives_the_actions_of_the_batched_rollout(smoke_workdir):
     e, states = 1, reset(keys)
     obs = lambda states: jax.tree.map(lambda x: np.asarray(x[e]), states.obs)  # noqa: E731
     policy.reset(obs(states)["background"])
-    got = []
+    got, seen = [], []
     for t in range(env.episode_length):
-        got.append(policy.select_action(obs(states)["images"], obs(states)["qpos"]))
+        seen.append(obs(states))
+        got.append(policy.select_action(seen[-1]["images"], seen[-1]["qpos"]))
         states = step(states, jnp.asarray(want[t]))
     got = np.stack(got)
     assert got.dtype == np.float32 and got.shape == (env.episode_length, 14)
@@ -57,3 +59,12 @@ def test_step_api_gives_the_actions_of_the_batched_rollout(smoke_workdir):
     np.testing.assert_array_equal(policy.select_action(twice(first["images"]), first["qpos"]), want_fitted)
     with pytest.raises(ValueError, match=r"images lack camera\(s\) \['top'\]"):
         policy.select_action({"angle": first["images"]["top"]}, first["qpos"])
+
+    # Chunk execution: a query every n steps, whose first n actions are executed in turn.
+    chunked = wavelet_jax.load_policy(smoke_workdir, seed=0, execution=Execution("chunk", chunk_steps=4))
+    chunked.reset(seen[0]["background"])
+    actions = np.stack([chunked.select_action(o["images"], o["qpos"]) for o in seen[:8]])
+    for q in (0, 4):
+        images = np.stack([seen[q]["images"][c] for c in config.cameras])[None]
+        chunk = predict_chunk(loaded.pdef, loaded.stats, chunked.variables, chunked.memory, images, seen[q]["qpos"][None])
+        np.testing.assert_allclose(actions[q : q + 4], chunk[0, :4], rtol=0, atol=1e-5)

@@ -102,7 +102,8 @@ class _OpenEpisode:
             # as raw chunk bytes, about twice as fast as h5py's selection machinery.
             frame_chunk = (1, *size, 3)
             self.raw = [
-                d.chunks == frame_chunk and d.id.get_create_plist().get_nfilters() == 0 for d in self.frames
+                d.chunks == frame_chunk == (1, *d.shape[1:]) and d.id.get_create_plist().get_nfilters() == 0
+                for d in self.frames
             ]
             self.qpos = self.file[ep.QPOS][()].astype(np.float32)
             self.action = self.file[ep.ACTION][()].astype(np.float32)
