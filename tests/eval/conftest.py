@@ -2,8 +2,9 @@
 
 One smoke-trained workdir serves every test: the tiny Wavelet Policy (64x64 `top` images,
 EfficientNet-B0 background encoder at quarter width) trained for a few steps on the small synthetic
-dataset of the training tests, configured with the black and purple tables, with short test episodes (``env.episode_length``) so that the
-rollouts stay cheap on a CPU; compiling the rollout dominates these tests.
+dataset of the training tests, its env configured with black and purple tables (the paper's
+table-colour shift) and short test episodes (``env.episode_length``) so that the rollouts stay
+cheap on a CPU; compiling the rollout dominates these tests.
 """
 
 from __future__ import annotations

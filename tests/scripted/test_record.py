@@ -22,6 +22,7 @@ def test_files_have_act_layout_and_replay_info(recorded):
     assert set(summary["stage_success_rate"]) == {"Touch", "Lift", "Transfer"}
     infos = E.validate_dataset(out, cameras=("top",), episode_length=160)
     assert [i.name for i in infos] == ["episode_0.hdf5", "episode_1.hdf5"]
+    assert all(i.image_size == (32, 32) for i in infos)
     env = envs.make("transfer_cube", render=False)
     attempts = []
     for i in range(2):
