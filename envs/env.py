@@ -1,17 +1,8 @@
 """Batched functional environment API (MuJoCo Playground style) for the four bimanual tasks.
 
-    env = envs.make("insertion", image_size=(240, 320), cameras=("top",))
-    state = jax.jit(env.reset)(key)                 # pure; jax.vmap(env.reset)(keys) for a batch
-    state = jax.jit(env.step)(state, action)        # action float32 [14]
-
-`EnvState` holds the MJX data, observations (qpos [14], images and backgrounds per camera), ACT's 0-4
-reward, the done flag, metrics (cumulative stage flags in the order of `env.stage_names`) and info
-(step counter, table colour, task counters, spawn, object disturbance flags).
-
-Physics runs `n_substeps` MJX steps per control step in a `lax.scan` (20 Hz control over 5 ms physics
-steps by default). As after `mujoco.mj_step`, the position-dependent fields of `state.data` (xpos,
-geom_xpos, contacts, cameras) describe the start of the last substep, one physics step behind qpos;
-stage flags and images both read those fields, so they agree with each other.
+Physics runs `n_substeps` MJX steps per control step in a `lax.scan`. As after `mujoco.mj_step`, the
+position-dependent fields of `state.data` (xpos, geom_xpos, contacts, cameras) describe the start of
+the last substep, one physics step behind qpos; stage flags and images both read them, so they agree.
 """
 
 from __future__ import annotations
@@ -325,20 +316,10 @@ class Env:
         spawn = self.task.spawn(k_spawn)
         return self.reset_to(k_rest, self.make_qpos(objects=spawn))
 
-    def reset_to(
-        self,
-        key: jax.Array,
-        qpos: jax.Array,
-        qvel: jax.Array | None = None,
-        action: jax.Array | None = None,
-    ) -> EnvState:
-        """A new episode from a given full state (replay, hand-placed tests).
-
-        Args:
-          key: PRNG key for the table colour and background occlusion.
-          qpos: full qpos [nq] (see make_qpos); qvel: [nv] (default 0).
-          action: the initial actuator command [14] (default: hold the arms' pose in qpos).
-        """
+    def reset_to(self, key: jax.Array, qpos: jax.Array, qvel: jax.Array | None = None,
+                 action: jax.Array | None = None) -> EnvState:
+        """A new episode from full qpos [nq] (see make_qpos) and qvel [nv] (default 0); `key` samples
+        the table colour and background occlusion; `action` [14] defaults to holding qpos's arm pose."""
         qpos, qvel, ctrl = self._physics_state("reset_to", qpos, qvel, action)
         data = self._data0.replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
         # Body, geom and site frames (for planners and images) and cameras (for images). Contacts and
@@ -379,23 +360,12 @@ class Env:
         }
         return EnvState(data=data, obs=obs, reward=zero, done=jnp.array(False), metrics=metrics, info=info)
 
-    def set_state(
-        self,
-        state: EnvState,
-        qpos: jax.Array,
-        qvel: jax.Array | None = None,
-        action: jax.Array | None = None,
-        stages: jax.Array | None = None,
-    ) -> EnvState:
-        """`state` with the physics state replaced (hand-placed tests, replay from a recorded state).
-
-        Only qpos / qvel / ctrl (and obs["qpos"], optionally the latched stages) change: the
-        position-dependent fields of data and the images refresh at the next step, whose physics
-        starts from qpos. Use `reset_to` for a fresh episode with matching images.
-
-        Args:
-          qpos: full qpos [nq]; qvel: [nv] (default 0); action: command [14] (default: hold the arm
-          pose in qpos); stages: bool [3] to pretend earlier stages were reached (default: keep).
+    def set_state(self, state: EnvState, qpos: jax.Array, qvel: jax.Array | None = None,
+                  action: jax.Array | None = None, stages: jax.Array | None = None) -> EnvState:
+        """`state` with qpos [nq] / qvel [nv] (default 0) / ctrl replaced (and obs["qpos"]; `stages`
+        bool [3] replaces the latched stages). `action` [14] defaults to holding qpos's arm pose. The
+        position-dependent data fields and images refresh at the next step; `reset_to` gives a fresh
+        episode with matching images.
         """
         qpos, qvel, ctrl = self._physics_state("set_state", qpos, qvel, action)
         data = state.data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl, qacc_warmstart=jnp.zeros_like(qvel))
@@ -424,10 +394,8 @@ class Env:
         return self._advance(data, action)[0]  # under jit the unused contact flags are dropped before lowering
 
     def _advance(self, data: mjx.Data, action: jax.Array):
-        """physics_step, and bool [n_obj]: the objects that had a contact with anything but the table
-        in any substep. A touch can begin and end between two control steps (a pad brushing an
-        object in a few milliseconds), so reading the contacts of the last substep alone would miss
-        it."""
+        """physics_step, and bool [n_obj]: objects touching anything but the table in any substep (a
+        brief touch can begin and end between two control steps)."""
         data = data.replace(ctrl=self.ctrl_from_action(action))
 
         def substep(carry, _):

@@ -1,26 +1,14 @@
 """Pure-JAX ray caster for MuJoCo scenes built from primitive geoms.
 
-One primary ray per pixel (through the pixel centre) is cast against every visible geom with
-closed-form intersections; the nearest hit gives depth, geom id and surface normal, and the pixel is
-shaded Lambertian + ambient with the model's lights plus its headlight. Everything runs inside
-``jax.jit`` on CPU and GPU and vmaps over a batch of states.
+One primary ray per pixel centre is cast against every visible geom with closed-form intersections;
+the nearest hit gives depth, geom id and normal, shaded Lambertian + ambient with the model's lights
+and headlight. Runs inside ``jax.jit`` on CPU and GPU and vmaps over a batch of states. Work happens
+in each camera's frame (static ray directions, rays start at the origin); a loop over the geoms of
+each type keeps a running nearest hit per ray, so no [rays x geoms] array is materialised.
 
-Design, in short:
-
-* All work happens in each camera's own frame. Geom poses are moved into camera frames once per
-  (camera, geom); the per-pixel ray directions are then static constants and every ray starts at
-  the origin, so a ray-geom test costs a few dot products and one quadratic.
-* Per geom type, a loop over its geoms (one closed-form test each, elementwise over [C, H*W]) keeps
-  a running nearest hit per ray, so no [rays x geoms] intermediate is materialised. Geoms that can
-  never be seen (alpha 0, a group not rendered) are dropped when the Renderer is built.
-* Normals are evaluated once per pixel, for the hit geom only (gathered by id).
-
-Conventions (those of MuJoCo): a camera looks along its frame's -z with +y up and +x right; the
-vertical field of view is the camera's ``fovy``; pixel (i, j) has its ray through
-((j + 0.5) / W, (i + 0.5) / H) of the image plane, row 0 at the top. Depth is the Euclidean distance
-from the camera centre along the (unit) ray to the first surface, the quantity ``mujoco.mj_ray``
-returns for a unit direction; a ray that hits nothing has depth ``inf`` and the background colour.
-Planes are one-sided (seen only from the side their +z normal points to), as in ``mj_ray``.
+Conventions (MuJoCo's): a camera looks along -z, +y up, +x right, vertical field of view ``fovy``,
+row 0 at the top. Depth is the Euclidean distance along the unit ray to the first surface (as
+``mujoco.mj_ray``); a miss has depth ``inf`` and the background colour. Planes are one-sided.
 """
 
 from __future__ import annotations
@@ -128,10 +116,7 @@ def _hit_plane(d, w, axes, size):
 
 
 def _hit(gtype, d, w, axes, size):
-    """Nearest hit distance of rays d (origin 0) with one geom, or several broadcast together.
-
-    gtype is a static type code; w (origin - centre), the axes and size broadcast against d.
-    """
+    """Nearest hit distance of rays d with geoms of static type ``gtype`` (w, axes, size broadcast)."""
     ww = _dot(w, w)
     if gtype == PLANE:
         return _hit_plane(d, w, axes, size)
@@ -168,10 +153,7 @@ def _first(*candidates):
 
 
 def _side_of_cylinder(d, w, ww, axis, r, h):
-    """First crossing of the side of the finite cylinder of radius r, |z| <= h, around ``axis``.
-
-    Returns (t, dz, wz, dw) so callers can reuse the projections.
-    """
+    """First crossing t of the side of the cylinder (radius r, |z| <= h), with projections dz, wz, dw."""
     dz = _dot(d, axis)
     wz = _dot(w, axis)
     dw = _dot(d, w)
@@ -242,13 +224,9 @@ def _hit_box(d, w, axes, size):
 
 
 def _local_normal(gtype, size, p, types_present):
-    """Outward surface normal (unnormalised) in the geom frame, per component.
+    """Outward unnormalised geom-frame normal (3-tuple of [...]) at local point ``p`` (3-tuple).
 
-    Args:
-      gtype: int [...] geom type codes; size, p: 3-tuples of [...] (geom size, local hit point).
-      types_present: the geom types that can occur (only their formulas are evaluated).
-    Returns:
-      3-tuple of [...].
+    Only the formulas of ``types_present`` are evaluated; ``gtype`` int [...] picks among them.
     """
     x, y, z = p
     sx, sy, sz = size
@@ -442,8 +420,7 @@ class Renderer:
         return t, jnp.where(hit, key & self._id_mask, -1)
 
     def _hits(self, d, groups):
-        """One geom per loop step over all rays [C, R]: the loop boundary keeps XLA from fusing the
-        whole geom chain into every consumer of the result (which would recompute it)."""
+        """One geom per scan step over all rays [C, R], so XLA does not fuse the chain into consumers."""
         best = jnp.full(d[0].shape, _MISS_KEY, jnp.int32)
         for gtype, idx, w, ax, size, hid in groups:
 
@@ -569,18 +546,10 @@ class Renderer:
 
 
 def square_occlusion(image, key, area_lo: float, area_hi: float, fill: int = 0):
-    """Covers one random axis-aligned square of an image with ``fill``.
+    """Covers one random axis-aligned square of ``image`` [H, W, ch] (any dtype) with ``fill``.
 
-    The square's area is a fraction f ~ U[area_lo, area_hi] of the image area (its side is clipped to
-    the shorter image side) and its position is uniform over the placements inside the image.
-
-    Args:
-      image: [H, W, ch] array (any dtype).
-      key: a JAX PRNG key.
-      area_lo, area_hi: area fraction bounds, 0 <= area_lo <= area_hi <= 1.
-
-    Returns:
-      the occluded image, same shape and dtype.
+    Its area is a fraction U[area_lo, area_hi] of the image's (side clipped to the shorter image
+    side), its position uniform inside the image. Returns the same shape and dtype.
     """
     if not 0.0 <= area_lo <= area_hi <= 1.0:
         raise ValueError(f"square_occlusion: need 0 <= area_lo <= area_hi <= 1, got ({area_lo}, {area_hi})")

@@ -1,20 +1,12 @@
 """MJCF of the bimanual scene: two 6-DoF ViperX-300s-like arms over a table, with cameras.
 
-The model is generated here from primitive geoms only (boxes, capsules, spheres, planes) so that MJX's
-fast collision paths and our own ray caster can handle every geom. Kinematics (joint layout, link
-offsets, ranges, base placement, start pose) follow the ViperX 300s as set up in ACT's ALOHA
-simulation; dynamics (masses, gains, damping, armature) are our own, tuned for MJX at 5 ms steps.
-
-Collision design (MJX cost grows with every candidate geom pair, so the set is kept minimal):
-  * arm links, gripper housings and finger plates are visual only (contype = conaffinity = 0);
-  * each finger has one collision capsule (the pad) on its inner face: capsule-box is a cheap
-    two-point contact, and two line contacts on opposite faces pin a box's rotation about every axis
-    except the closing axis, which friction (condim 4: sliding + torsion) holds;
-  * pads collide with objects and the table, objects with each other and the table, pads never with
-    pads; the table is a plane (cheap contacts with everything).
-
-Conventions: every geom is visible (a geom with alpha 0 would be skipped by ray casting); names are
-prefixed by arm (`left/`, `right/`); object geoms and bodies are named by the task modules.
+Primitive geoms only, for MJX's fast collision paths and the ray caster. Kinematics follow the
+ViperX 300s of ACT's ALOHA simulation; dynamics are tuned for MJX at 5 ms steps. Collision pairs
+are kept minimal: links, housings and finger plates are visual only; each finger has one collision
+capsule (the pad) on its inner face (two line contacts on opposite faces plus condim 4 friction
+hold a box); pads collide with objects and the table, objects with each other and the table, pads
+never with pads; the table is a plane. Every geom is visible (ray casting skips alpha 0); names are
+prefixed by arm (`left/`, `right/`).
 """
 
 from __future__ import annotations

@@ -1,31 +1,14 @@
 """Scripted demonstrations: end-effector waypoints per task, turned into joint targets by IK in JAX.
 
-    policy = ScriptedPolicy(env)
-    actions = jax.vmap(policy.plan)(states)        # [N, T, 14] from a batch of reset states
-    rollout = jax.jit(make_rollout(env))           # reset + plan + T env steps, one lax.scan
-    out = rollout(keys, no_replay(env, len(keys)))
-
-Planning. Each task turns the initial object poses into two waypoint schedules (one per arm):
-times (seconds, static), targets for the pinch point (the centre between the finger pads),
-gripper orientations and normalised gripper commands (1 open, 0 closed), interpolated linearly
-(orientations by slerp); the target of control step t is the schedule at (t + 1) * control_dt.
-
-Inverse kinematics. A JAX forward kinematics of the ViperX chain (envs.scene's offsets and axes)
-gives the pinch point, the gripper frame and the geometric Jacobian in closed form. Each control
-step runs IK_ITERS damped-least-squares updates dq = J^T (J J^T + lambda^2 I)^-1 e (orientation
-rows weighted by ORI_WEIGHT metres per radian, steps clipped to MAX_DQ, joints to their ranges),
-warm-started from the previous step's solution. Pitching the gripper down from the start pose
-crosses the wrist singularity, so each plan first pitches the gripper in place (READY_TIME), where
-no roll is asked for: the IK stays on the forearm_roll ~ 0 branch. The actions are joint targets,
-exactly what the env executes.
-
-Plans are open loop, as ACT's scripted policies are: `ScriptedController` (the evaluation
-harness's controller interface) plans once in `start` and indexes the plan in `query`.
-
-Grasp geometry. A gripper pitched down by `pitch` degrees reaches pad_reach(pitch) below the pinch
-point, so the pinch point is placed above an object's centre to keep the pads off the table (and
-off an object below). A carried object keeps its grasp orientation, so "object centre at P"
-becomes "pinch point at P + grasp offset".
+Each task turns the initial object poses into one waypoint schedule per arm: static times (s),
+pinch-point targets (between the finger pads), gripper orientations and gripper commands (1 open,
+0 closed), interpolated linearly (orientations by slerp); control step t targets the schedule at
+(t + 1) * control_dt. Each step runs IK_ITERS damped-least-squares updates on a closed-form forward
+kinematics of the ViperX chain (orientation rows weighted by ORI_WEIGHT m/rad, steps clipped to
+MAX_DQ, joints to their ranges), warm-started from the previous step. Pitching down from the start
+pose crosses the wrist singularity, so each plan first pitches the gripper in place (READY_TIME) to
+stay on the forearm_roll ~ 0 branch. Plans are open loop (as ACT's): `ScriptedController` plans
+once in `start`. A gripper pitched by `pitch` reaches pad_reach(pitch) below the pinch point.
 """
 
 from __future__ import annotations
@@ -516,10 +499,10 @@ class ScriptedPolicy:
         self.num_steps = int(num_steps or env.episode_length)
         self.control_dt = float(env.control_dt)
 
-    def plan_from_objects(self, objects: jax.Array, start_qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Actions [T, 14] and IK errors [T, 2, 6] from object poses [n_obj, 7] and the arms' start
-        joints [2, 6]."""
-        scheds = self.planner(objects)  # (left, right)
+    def plan_with_errors(self, state) -> tuple[jax.Array, jax.Array]:
+        """Actions [T, 14] and IK errors [T, 2, 6] for one reset state."""
+        scheds = self.planner(self.env.object_poses(state.data))  # (left, right)
+        start_qpos = state.data.qpos[jnp.asarray(self.env.ids.arm_qpos)]  # [2, 6]
         times = (jnp.arange(self.num_steps, dtype=jnp.float32) + 1.0) * self.control_dt
 
         def step(q, t):
@@ -537,13 +520,7 @@ class ScriptedPolicy:
 
     def plan(self, state) -> jax.Array:
         """Actions f32 [T, 14] for one reset state (vmap over a batch)."""
-        actions, _ = self.plan_with_errors(state)
-        return actions
-
-    def plan_with_errors(self, state) -> tuple[jax.Array, jax.Array]:
-        objects = self.env.object_poses(state.data)
-        q0 = state.data.qpos[jnp.asarray(self.env.ids.arm_qpos)]  # [2, 6]
-        return self.plan_from_objects(objects, q0)
+        return self.plan_with_errors(state)[0]
 
 
 class ScriptedController:

@@ -1,21 +1,11 @@
 """MJX's Warp implementation of the physics (``envs.make(task, impl="warp")``), for NVIDIA GPUs.
 
-MJX runs a model as JAX code (``impl="jax"``, the default: any backend, bit-reproducible on a CPU)
-or through MuJoCo Warp's kernels (``impl="warp"``: needs ``warp-lang``, ``pip install -e
-'.[warp]'``; Warp also compiles its kernels for a CPU, which the tests use). The Warp data differ in
-one way the environment sees: all environments of a vmapped batch share one contact buffer of
-``naconmax`` slots (``max_worlds`` times the JAX implementation's per-environment capacity), in
-which each contact carries the index of its environment (``contact__worldid``) and only the first
-``nacon`` slots are filled, in no fixed order.
-
-:func:`world_any` turns such a buffer into per-environment flags: inside ``jax.vmap`` it scatters
-each contact into the row of its environment (a custom batching rule, since the buffer itself is
-not batched); outside it treats the buffer as one environment's. The flags are a maximum over the
-contacts, so the buffer's order does not change them.
-
-Limits: one level of ``jax.vmap`` over environments; at most ``max_worlds`` environments per
-batch; on a GPU the physics need not be bit-reproducible run to run (contacts are collected with
-atomic operations), so recorded datasets and the determinism tests use ``impl="jax"``.
+Needs ``warp-lang`` (docs/envs.md). All environments of a vmapped batch share one contact buffer of
+``naconmax`` slots (``max_worlds`` times the JAX implementation's per-environment capacity); each
+contact carries its environment (``contact__worldid``) and only the first ``nacon`` slots are filled,
+in no fixed order. :func:`world_any` turns it into per-environment flags (a maximum over contacts,
+so order-free): inside ``jax.vmap`` through a custom batching rule, outside as one environment's.
+One level of ``jax.vmap`` only; on a GPU not bit-reproducible, so datasets use ``impl="jax"``.
 """
 
 from __future__ import annotations

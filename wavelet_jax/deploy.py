@@ -1,14 +1,9 @@
-"""A trained policy one control step at a time, for a robot or another simulator.
-
-    policy = wavelet_jax.load_policy("runs/insertion", seed=0)
-    policy.reset(background)                      # each episode: the object-free scene
-    action = policy.select_action(images, qpos)   # each control step: float32 [14]
+"""A trained policy one control step at a time, for a robot or another simulator (README shows use).
 
 Images are uint8 ``{camera: [H, W, 3]}`` over the run's cameras (or ``[C, H, W, 3]`` in their
-order) at any size, fitted to the run's like the training data (``episodes.fit_image``); ``qpos``
-holds the raw joint positions. Chunks become actions by the run's ``eval`` execution: ACT's
-temporal ensembling (``ensemble_step``, the evaluation harness's too) or n actions per chunk. A step
-is one jitted program on JAX's default device (CPU or GPU).
+order) at any size, fitted like the training data (``episodes.fit_image``); ``qpos`` holds raw joint
+positions. Chunks become actions by the run's ``eval`` execution (``ensemble_step`` or n actions per
+chunk). A step is one jitted program on JAX's default device.
 """
 
 from __future__ import annotations

@@ -1,15 +1,9 @@
-"""Policy adapters: one small object per policy family that training and evaluation drive.
+"""Policy adapters: one ``PolicyDef`` per policy family, what training and evaluation drive.
 
-Training and evaluation never call a Linen module directly; they go through a ``PolicyDef``:
-
-  variables = pdef.init(key, example_batch)             # {"params": ..., maybe "batch_stats": ...}
-  loss, metrics = pdef.loss(params, consts, batch, key, train=True)   # batch already normalised
-  memory = pdef.encode_world(variables, backgrounds)    # once per rollout
-  actions = pdef.act(variables, images, qpos, memory)   # every control step, [B, H, D] normalised
-
-``consts`` holds what the loss needs besides the trained parameters: the non-trained collections
-(frozen BatchNorm statistics) and the world-prior reference ``bg_init`` (theta_bg^(0)).
-New policy families (the ACT baseline) register themselves in ``POLICIES``.
+``init(key, example_batch)``, ``loss(params, consts, batch, key, train)`` (normalised batch),
+``encode_world(variables, backgrounds)`` (once per rollout), ``act(variables, images, qpos,
+memory)`` ([B, H, D] normalised). ``consts`` holds the non-trained collections and the world-prior
+reference ``bg_init``. Families register in ``POLICIES``.
 """
 
 from __future__ import annotations

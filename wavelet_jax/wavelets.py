@@ -1,15 +1,9 @@
 """Discrete wavelet transforms along one axis of a JAX array: ``analysis`` and its inverse ``synthesis``.
 
-The coefficients are ordered ``[U_S, V_S, V_{S-1}, ..., V_1]`` (approximation of the coarsest level
-first, then details from coarse to fine, as ``pywt.wavedec`` orders them). Each basis (haar, bior1.1,
-bior2.4, rbio1.1, sym5, db5, coif3) is a periodised two-channel filter bank: each level is a
-precomputed (numpy) matrix built from the filters (circular convolution + downsampling by 2, the
-convention of ``pywt`` ``mode='periodization'``) applied with one contraction along the axis; the
-synthesis matrices are built from the reconstruction filters. For ``haar`` a level is the paper's
-``U^(s)_k = (U_2k + U_2k+1) / sqrt2`` and ``V^(s)_k = (U_2k - U_2k+1) / sqrt2``.
-
-Both are pure jnp functions of the input: jit-, vmap- and grad-safe. Lengths must be divisible by
-``2**levels`` (the periodised transform then never pads).
+Coefficients are ordered ``[U_S, V_S, V_{S-1}, ..., V_1]`` (as ``pywt.wavedec``). Each basis (haar,
+bior1.1, bior2.4, rbio1.1, sym5, db5, coif3) is a periodised filter bank (``pywt``
+``mode='periodization'``), each level one precomputed matrix contracted along the axis. Pure jnp:
+jit-, vmap- and grad-safe. Lengths must be divisible by ``2**levels``.
 """
 
 from __future__ import annotations

@@ -1,11 +1,8 @@
 """What every task shares: object specs, jittable spawn sampling, contact queries, stage latching.
 
-A task contributes three things to the scene and the env:
-  * `objects_xml(physics)`: free bodies placed on the table (primitive geoms, condim 4);
-  * `spawn(key)`: object positions [n_objects, 3] from a PRNG key, without interpenetration;
-  * `evaluate(query, carry)`: this step's conditions for the three paper stages, ACT's 0-4 reward and
-    the updated task carry (counters for conditions that must hold for several control steps).
-The env latches the conditions into cumulative, nested stages (see `latch_stages`).
+A task gives `objects_xml(physics)` (free bodies on the table), `spawn(key)` (object positions
+[n_objects, 3], no interpenetration) and `evaluate(query, carry)` (this step's conditions for the
+three stages, ACT's 0-4 reward, the updated counters); the env latches the stages (`latch_stages`).
 """
 
 from __future__ import annotations

@@ -1,33 +1,14 @@
 """The grain input pipeline: random (episode, t) samples from episode files, batched.
 
-Data flow::
+``MapDataset.range(N)`` over every valid (episode, t) (N = sum of episode lengths, equal weight, as
+``memory.sample_batch``): train shuffles, repeats and batches (reshuffled per epoch), val is one pass
+in a fixed order; ``EpisodeSource.read_batch`` reads an index batch [B] into the batch arrays of the
+"Batches" contract (docs/design.md; raw values, past the episode end zero actions with ``is_pad``).
 
-    episode files --validate--> EpisodeSource (len N = sum of episode lengths, item = one (episode, t))
-    MapDataset.range(N)
-      train: .shuffle(derived seed) .repeat() .batch(B, drop_remainder)   (infinite, reshuffled per epoch)
-      val:   .shuffle(split-derived seed) .batch(B, drop_remainder)       (one pass, fixed order)
-      .map(EpisodeSource.read_batch)       (index batch [B] -> batch dict, read into the batch arrays)
-      -> .to_iter_dataset(ReadOptions) [-> .mp_prefetch(num_workers)] -> iterator
-
-A sample is every valid timestep of every episode with equal weight (the same distribution as the
-in-memory ``memory.sample_batch``); the epoch is one pass over all (episode, t) pairs.
-
-Batches follow the "Batches" contract (raw values; normalisation happens in the training step)::
-
-    images      uint8 [B, C, H, W, 3]   frames at t, cameras in the configured order
-    background  uint8 [B, C, H, W, 3]   /observations/background/<cam>, else the episode's first frame
-    qpos        f32   [B, Dq]           at t
-    actions     f32   [B, H, Da]        actions t .. t+H-1, zeros past the episode end
-    is_pad      bool  [B, H]            True where the action is padding
-
-Determinism: the element order depends only on the loader seed, the split seed and the episode
-files; one batch is one grain element, so the stream is the same for any number of worker
-processes, and the iterator's state (``get_state``) restores the exact next batch (grain's
-``CheckpointSave/CheckpointRestore``).
-
-Seed-parallel training: ``seed=[s0, s1, ...]`` gives batches [S, B, ...] whose slice s is exactly the
-batch a loader with ``seed=s_s`` yields at that step (one grain element zips the S per-seed index
-batches), with one iterator state to checkpoint.
+Determinism: the order depends only on the loader seed, the split seed and the files; one batch is
+one grain element, so the stream is the same for any number of workers, and ``get_state`` restores
+the exact next batch. ``seed=[s0, s1, ...]`` gives batches [S, B, ...] whose slice s is the batch a
+loader with ``seed=s_s`` yields at that step, with one iterator state to checkpoint.
 """
 
 from __future__ import annotations

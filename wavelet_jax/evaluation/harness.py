@@ -1,15 +1,9 @@
 """Batched evaluation rollouts: N episodes, physics + rendering + policy in one jitted ``lax.scan``.
 
-  ctrl = PolicyController(pdef, stats, cameras)        # or envs' scripted controller
-  rollout = make_rollout(env, ctrl, Execution("ensemble", k=0.01), video_episodes=4)
-  result = rollout(params, keys)                       # jit-compiled once, reused across seeds
-
-A controller has ``horizon`` (chunk length), ``start(params, states) -> cstate`` (once, after
-reset: the learned policy's World Prior Memory from the background images) and
-``query(params, cstate, states, t) -> [N, horizon, 14]`` raw actions. Execution: ``ensemble``
-(ACT's temporal ensembling: query every step; step t's action averages every chunk covering t,
-weighted exp(-k i), i = 0 the oldest, i.e. the chunk of step s weighs exp(-k s), kept in two
-buffers shifted by one each step) or ``chunk`` (query every n steps, execute n actions open-loop).
+A controller has ``horizon`` (chunk length), ``start(params, states) -> cstate`` (once after reset)
+and ``query(params, cstate, states, t) -> [N, horizon, 14]`` raw actions. Execution: ``ensemble``
+(ACT's temporal ensembling: step t's action averages every chunk covering t, weighted exp(-k i),
+i = 0 the oldest) or ``chunk`` (query every n steps, execute n actions open-loop).
 """
 
 from __future__ import annotations

@@ -1,30 +1,17 @@
 """ACT (Action Chunking with Transformers), the paper's baseline, in Flax Linen.
 
-The DETR-style conditional VAE of ACT (Zhao et al., 2023), rebuilt from its published description
-and hyperparameters (see ``docs`` and the architecture reference):
+ACT's DETR-style conditional VAE (Zhao et al., 2023), rebuilt from its published description: a
+CVAE encoder (training only) over [CLS; qpos; actions] gives (mu, logvar) [B, 32] (z = 0 at test
+time); a shared ResNet18 trunk turns each camera into tokens (1x1 conv to d, cameras side by side,
+2-D sine positions), preceded by latent and qpos tokens, through 4 post-norm encoder layers; H
+learned queries through the decoder -> LayerNorm -> Dense -> actions [B, H, D].
 
-  CVAE encoder (training only)
-    [CLS; W_q qpos; W_a a_1..a_H] + fixed 1-D sine table  -> 4 post-norm layers
-    (padded chunk steps masked out of the keys) -> CLS -> Dense -> (mu, logvar)  [B, 32] each
-    z = mu + exp(logvar / 2) * eps in training; z = 0 (the prior mean) at test time
-  Observation encoder
-    images uint8 [B, C, H, W, 3] -> ImageNet normalisation -> ResNet18 trunk (ACT shares one trunk
-    across cameras) -> [B, h, w, 512] -> 1x1 conv -> d -> cameras side by side along the width
-    -> [B, h * C * w, d] with a 2-D sine encoding per camera;
-    two more tokens in front: W_z z (latent) and W_s qpos (proprioception), learned positions
-    -> 4 post-norm encoder layers (positions added to queries and keys in every layer, DETR-style)
-  Decoder
-    H learned query embeddings (zero targets, queries as positions) -> post-norm decoder layer(s)
-    -> LayerNorm -> Dense -> actions [B, H, D]
+ACT nominally builds 7 decoder layers but reads only the first one's output; ``dec_layers = 1`` is
+the default and ``dec_layers = 7`` reproduces the nominal stack (and parameter count).
 
-ACT nominally builds 7 decoder layers but reads only the first layer's (normalised) output, so the
-other six never influence the actions. We build ``dec_layers = 1`` by default; ``dec_layers = 7``
-reproduces the nominal stack (and ACT's parameter count) with the same first-layer read-out.
-
-Entry points (the same contract as ``WaveletPolicy``): ``encode_world`` returns an empty memory
-``[B, 0, d]`` (ACT has no world prior), ``act(images, qpos, memory)`` decodes with the prior mean
-z = 0 and is deterministic; ``__call__(images, qpos, actions, is_pad, train)`` is the training
-forward and returns ``(actions_hat, mu, logvar)``.
+Same contract as ``WaveletPolicy``: ``encode_world`` returns an empty memory [B, 0, d], ``act(images,
+qpos, memory)`` is deterministic (z = 0); ``__call__(images, qpos, actions, is_pad, train)`` returns
+``(actions_hat, mu, logvar)``.
 """
 
 from __future__ import annotations

@@ -1,19 +1,11 @@
 """Pieces shared by the CNN backbones: input normalisation, norm layers, initialisers, masks.
 
-Normalisation choice (``norm=``) for every backbone:
-
-* ``"group"`` (default): GroupNorm, for training from scratch. The group count is the largest divisor of
-  the channel count that is at most 32 (``group_count``), so narrow test presets (8 channels) still work.
-* ``"frozen_bn"``: BatchNorm that always uses its running statistics (``batch_stats`` collection,
-  eps 1e-5 as in torchvision), for ImageNet weights imported with ``wavelet_jax.models.weights``. The
-  statistics never change. The affine scale/bias live in ``params`` like any other parameter; to keep
-  them frozen as well, build the optimiser with ``with_frozen_norms`` (or use ``trainable_mask``).
-
-Both choices give the same ``params`` tree (a norm layer has ``scale`` and ``bias`` either way), so the
-parameter count does not depend on the norm.
-
-Parameters are always float32; ``dtype`` is the compute dtype (e.g. ``jnp.bfloat16`` on GPU). Norm
-statistics are reduced in float32 whatever the compute dtype (GroupNorm: ``trunk_ops.GroupNorm``).
+``norm=``: ``"group"`` (default, from scratch): GroupNorm with ``group_count`` groups (the largest
+divisor of the channels at most 32); ``"frozen_bn"``: BatchNorm on its fixed running statistics
+(``batch_stats``, eps 1e-5 as torchvision) for imported ImageNet weights, whose scale/bias stay in
+``params`` (freeze them with ``with_frozen_norms`` / ``trainable_mask``). Both give the same
+``params`` tree. Parameters are float32; ``dtype`` is the compute dtype; norm statistics are reduced
+in float32.
 """
 
 from __future__ import annotations

@@ -1,25 +1,11 @@
 """EfficientNet-B0 (torchvision's ``efficientnet_b0().features`` + global average pool), NHWC, Flax Linen.
 
-Layout, exactly torchvision's: stem 3x3/2 conv (pad 1) -> norm -> SiLU; seven MBConv stages
-(expand 1x1 conv -> norm -> SiLU, depthwise kxk conv with stride and pad (k-1)//2 -> norm -> SiLU,
-squeeze-excitation (mean -> 1x1 conv -> SiLU -> 1x1 conv -> sigmoid -> scale), project 1x1 conv ->
-norm, residual when stride 1 and channels unchanged); head 1x1 conv to 4x the last stage's width
-(1280) -> norm -> SiLU; mean over H, W -> ``[B, 1280]``.
-
-``width_mult`` / ``depth_mult`` scale channels and block counts the way torchvision does
-(channels rounded by ``make_divisible(c * width_mult, 8)``, blocks ``ceil(n * depth_mult)``), which
-gives tiny presets for tests (``width_mult=0.25, depth_mult=0.34`` -> 320 features).
-
-Stochastic depth and dropout: both off by default (``stochastic_depth_prob=0.0``,
-``dropout_rate=0.0``). When set, they act only with ``train=True`` and need a ``"dropout"`` rng.
-Stochastic depth follows torchvision (probability ``p * block_index / n_blocks``, per-sample
-"row" mode, survivors scaled by ``1 / (1 - p)``); torchvision trains B0 with 0.2. Dropout applies
-to the pooled features (torchvision's applies to the classifier input, the same tensor).
-With ``train=False`` (the default) the module is deterministic.
-
-Module names: ``stem_conv``/``stem_norm``, ``stage{s}_{i}/{expand,dw,project}_{conv,norm}``,
-``stage{s}_{i}/se/{fc1,fc2}``, ``head_conv``/``head_norm``; ``weights.py`` maps them onto
-torchvision's ``features.{s}.{i}.block.{j}`` names.
+Layout exactly torchvision's (stem, seven MBConv stages with squeeze-excitation, 1x1 head to 1280,
+mean over H, W -> ``[B, 1280]``). ``width_mult`` / ``depth_mult`` scale channels and block counts as
+torchvision does, which gives tiny presets for tests (``width_mult=0.25, depth_mult=0.34`` -> 320).
+Stochastic depth (torchvision's per-sample rule) and dropout (on the pooled features) are off by
+default and act only with ``train=True``, with a ``"dropout"`` rng. ``weights.py`` maps the module
+names onto torchvision's ``features.{s}.{i}.block.{j}``.
 """
 
 from __future__ import annotations

@@ -1,17 +1,10 @@
 """Wavelet Policy (Linen): visual tokens + World Prior Memory -> shared encoder -> horizon queries
 -> wavelet subbands -> SE2MD decoders -> inverse transform -> action chunk.
 
-Data flow for one control step (paper, Method; shapes at 480x640, one camera, defaults):
-
-  images uint8 [B, C, 480, 640, 3] -> ImageNet normalisation -> ResNet18 trunk per camera
-      -> [B, C, 15, 20, 512] ++ auxiliary map [.., 216] -> 1x1 conv -> 512 -> 300 tokens
-      -> condense to L = 39 -> d_v = 64 -> views concatenated [B, 39, 64 C] -> Dense -> X_t [B, 39, d]
-  backgrounds [B, C, 480, 640, 3] -> EfficientNet-B0 -> W_f -> W_m -> M_wp [B, K, d]   (once per rollout)
-  H_t = Enc([M_wp; X_t] + P_enc)                                    [B, K + 39, d]
-  Z   = CrossAttn(Q, H_t), Q learned                                 [B, H, d]
-  [U_3, V_3, V_2, V_1] = Haar(Z) along the horizon                  [B, 5|5|10|20, d]
-  R_hat = Pi_R(Dec_R(R + P_R, H_t)) per subband (SE2MD)
-  U_hat^(0) = inverse Haar(R_hat), actions = g_a(U_hat^(0))           [B, H, D]
+  images [B, C, H, W, 3] -> trunk + auxiliary map -> condensed tokens -> X_t [B, L, d]
+  backgrounds -> EfficientNet-B0 -> M_wp [B, K, d]                  (once per rollout)
+  H_t = Enc([M_wp; X_t] + P_enc); Z = CrossAttn(Q, H_t)             [B, H, d]
+  subbands of Z along the horizon -> per-subband decoders -> inverse transform -> actions [B, H, D]
 
 Entry points: ``encode_world`` (backgrounds -> memory) and ``act`` (images, qpos, memory ->
 actions; never touches the background encoder), and ``__call__`` for training (both).

@@ -1,19 +1,9 @@
 """ResNet18 trunk (torchvision's structure without avgpool/fc), NHWC, Flax Linen.
 
-Layout, exactly torchvision's ``resnet18``: conv1 7x7/2 (pad 3, no bias) -> norm -> ReLU ->
-max-pool 3x3/2 (pad 1) -> layer1..layer4 of two BasicBlocks each (widths w, 2w, 4w, 8w; the first
-block of layers 2-4 has stride 2 and a 1x1/2 conv + norm downsample on the shortcut). Every
-spatial step is ``ceil(n / 2)``, so ``[B, H, W, 3] -> [B, ceil(H/32), ceil(W/32), 8w]``
-(480x640 -> 15x20x512 at the default width 64).
-
-Module names (``conv1``, ``norm1``, ``layer2_0/downsample_conv`` ...) mirror torchvision's
-(``conv1``, ``bn1``, ``layer2.0.downsample.0`` ...); ``weights.py`` maps one onto the other.
-
-Usage::
-
-    model = ResNet18(width=64, norm="frozen_bn", dtype=jnp.bfloat16)
-    variables = model.init(key, normalize_imagenet(images_uint8))   # {params, batch_stats}
-    features = model.apply(variables, normalize_imagenet(images_uint8))  # [B, h, w, 512]
+Layout exactly torchvision's ``resnet18``; every spatial step is ``ceil(n / 2)``, so
+``[B, H, W, 3] -> [B, ceil(H/32), ceil(W/32), 8w]`` (480x640 -> 15x20x512 at width 64). Module
+names (``conv1``, ``norm1``, ``layer2_0/downsample_conv`` ...) mirror torchvision's; ``weights.py``
+maps one onto the other.
 """
 
 from __future__ import annotations

@@ -1,24 +1,15 @@
 """A convolution that stays a plain convolution when vmapped over its kernel (seed-parallel training).
 
-Seed-parallel training vmaps the whole train step over a leading seed axis of the parameters.
-JAX's own batching rule turns a convolution whose kernel is batched into ONE grouped convolution
-(``feature_group_count = seeds``), and its gradients into grouped ones too, which on a GPU run far
-slower than the plain convolution.
-
-``conv_general_dilated`` here has ``jax.lax.conv_general_dilated``'s signature (Flax's ``nn.Conv``
-takes it as its ``conv_general_dilated`` field) and computes the same thing:
+JAX batches a convolution whose kernel is vmapped (the seed axis) into one grouped convolution, and
+its gradients too, far slower on a GPU. ``conv_general_dilated`` here has
+``jax.lax.conv_general_dilated``'s signature (Flax's ``nn.Conv`` field) and computes the same:
 
 * A 1x1 convolution without padding or dilation is a matrix product over the channels of the
-  strided input pixels (``_pointwise_dot``): the same sums in another order. XLA's GPU command
-  buffers take matrix products, and vmapped over seeds the product is one batched product.
-* Any other ungrouped convolution, unbatched, is ``lax.conv_general_dilated`` bit for bit. When its
-  kernel carries a vmapped axis it runs one plain convolution per index of that axis and stacks the
-  results, for the forward pass and for both gradients (a ``custom_vjp`` whose forward and backward
-  functions each have a ``custom_vmap`` rule), so each seed runs exactly the single-seed
-  convolutions while every other op of the step stays batched over the seeds.
-* When only the input is batched (one kernel for all), and for grouped convolutions (the
-  EfficientNet's depthwise ones, whose batched form is simply a wider depthwise convolution), JAX's
-  own rule applies.
+  strided pixels (``_pointwise_dot``), one batched product under a vmap.
+* Any other ungrouped convolution is ``lax.conv_general_dilated``; with a vmapped kernel axis it runs
+  one plain convolution per index, forward and both gradients (a ``custom_vjp`` whose functions have
+  ``custom_vmap`` rules).
+* With only the input batched, and for grouped convolutions, JAX's own rule applies.
 """
 
 from __future__ import annotations

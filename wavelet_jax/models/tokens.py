@@ -1,17 +1,10 @@
 """Visual tokens (per camera) and World Prior Memory tokens.
 
-Per camera (paper, "Multi-view Visual Feature Extraction"): the trunk's ``[h, w, C]`` map is
-concatenated with a 216-channel auxiliary map, projected 1x1 to 512, flattened to ``h*w`` tokens,
-condensed to ``L`` tokens and projected to ``d_v``.
-
-Auxiliary map split (the paper gives only the total of 216): 128 channels of fixed 2-D sine
-positional encoding, 32 channels of a learned camera-view embedding and 56 channels of a robot-state
-(qpos) embedding, the last two broadcast over the grid.
-
-Token condensation (``h*w`` -> ``L``): as in the authors' public release, the ``h*w`` tokens act as
-the input CHANNELS of a 1-D convolution with ``L`` output channels that slides (kernel 3, replicate
-padding) along the feature axis; it is a learned token mixing whose weights are shared across
-feature positions, with only ``L * h*w * 3`` parameters.
+Per camera: the trunk's ``[h, w, C]`` map ++ a 216-channel auxiliary map (128 fixed 2-D sine
+positions, 32 learned camera-view and 56 qpos embedding channels, the paper giving only the total)
+-> 1x1 to 512 -> ``h*w`` tokens -> condensed to ``L`` -> ``d_v``. Condensation, as in the authors'
+release: the ``h*w`` tokens are the input channels of a 1-D convolution (``L`` outputs, kernel 3,
+replicate padding) sliding along the feature axis.
 """
 
 from __future__ import annotations

@@ -1,21 +1,14 @@
 """The CNN trunks' memory-bound layers: GroupNorm with its gradient written out, and ResNet18's max-pool.
 
-At the paper's 480x640 the norms and the pooling read and write every full-resolution feature map
-several times a step, forward and backward. Both layers compute Flax's functions with Flax's
-parameters (``flax.linen.GroupNorm``, ``flax.linen.max_pool``), so checkpoints and imported weights
-fit either, in fewer passes over the map:
+Both compute Flax's functions with Flax's parameters (``flax.linen.GroupNorm``,
+``flax.linen.max_pool``) in fewer passes over full-resolution feature maps:
 
-* ``group_norm``: per-channel sums of ``x`` and ``x**2`` over the pixels (a reduction whose kept
-  axis, the channels, is the contiguous one), then the tiny ``[B, C]`` sums added up per group;
-  Flax's arithmetic (float32 statistics, ``var = E[x^2] - E[x]^2`` clipped at 0). Its gradient is
-  written out: one pass over the map for the per-sample, per-channel sums of ``dy`` and
-  ``dy * (x - mean)`` (from which the input, scale and bias gradients follow on ``[B, C]`` arrays)
-  and one element-wise pass for ``dx``. Outputs and gradients equal Flax's to float32 rounding.
-* ``max_pool_3x3s2``: the maximum over the nine strided slices of the padded input, which also
-  records which of the nine won (the first maximum in row-major window order, the element XLA's
-  select-and-scatter picks); its gradient sends each output's cotangent back to that element, the
-  input grid written as its four 2x2 phases (``_pool_backward``). The forward is exact; the gradient
-  equals XLA's up to the order in which an input that wins several windows adds their cotangents.
+* ``group_norm``: per-channel sums of ``x`` and ``x**2`` over the pixels, added up per group on
+  ``[B, C]``; float32 statistics, ``var = E[x^2] - E[x]^2`` clipped at 0. The gradient takes one
+  reduction pass (sums of ``dy`` and ``dy * (x - mean)``) and one element-wise pass for ``dx``.
+* ``max_pool_3x3s2``: the maximum of the nine strided slices, recording the first winner (the
+  element XLA's select-and-scatter picks); the gradient is built per 2x2 phase of the input
+  (``_pool_backward``) and equals XLA's up to the summation order of shared winners.
 """
 
 from __future__ import annotations

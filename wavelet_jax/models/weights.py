@@ -1,24 +1,11 @@
 """Import torchvision ImageNet weights (ResNet18, EfficientNet-B0) from a local file. Nothing is downloaded.
 
-Files use torchvision's parameter names (``conv1.weight``, ``layer1.0.bn1.running_mean``,
-``features.2.0.block.1.0.weight`` ...):
-
-* ``.safetensors`` and ``.npz``: read with numpy only (no torch needed);
-* ``.pth`` / ``.pt``: a torchvision ``state_dict`` (or a checkpoint dict holding one under
-  ``"state_dict"`` / ``"model"``), read with ``torch.load(weights_only=True)`` when torch is installed.
-
-The loaders return Flax variables ``{"params", "batch_stats"}`` (host numpy float32 arrays) for the
-backbones built with ``norm="frozen_bn"``: conv weights OIHW -> HWIO, BatchNorm weight/bias ->
-scale/bias, running_mean/var -> batch_stats mean/var. The classifier (``fc.*``, ``classifier.*``) and
-``num_batches_tracked`` are ignored; any other missing or unexpected key, or a shape mismatch, is a
-ValueError naming the key, the shapes and the file.
-
-Typical use (the policy grafts the result into its own variables with ``graft_variables``)::
-
-    pretrained = load_resnet18_variables("resnet18-f37072fd.safetensors")
-    variables = graft_variables(variables, pretrained, ("backbone",))
-
-Command line (convert a .pth once where torch is installed, use the .safetensors anywhere)::
+Files use torchvision's parameter names: ``.safetensors`` and ``.npz`` are read with numpy only;
+``.pth`` / ``.pt`` (a ``state_dict``, or a dict holding one under ``"state_dict"`` / ``"model"``)
+with ``torch.load(weights_only=True)`` when torch is installed. The loaders return host float32
+Flax variables ``{"params", "batch_stats"}`` for backbones built with ``norm="frozen_bn"``. The
+classifier and ``num_batches_tracked`` are ignored; any other missing or unexpected key, or a shape
+mismatch, is a ValueError naming the key, the shapes and the file.
 
     python -m wavelet_jax.models.weights convert resnet18.pth resnet18.safetensors --arch resnet18
     python -m wavelet_jax.models.weights inspect resnet18.safetensors

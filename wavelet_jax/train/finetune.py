@@ -1,23 +1,13 @@
 """Fine-tuning from another run (the paper's Q2: Transfer Cube -> Transfer Plus) and its metrics.
 
-With ``config.finetune.from_workdir`` every seed starts from the parameters (and frozen
-collections) of the source's ``config.finetune.checkpoint``: seed i from source seed i, or every
-seed from the source's only seed; optimizer, step, PRNG and best tracking start fresh, and the WPA
-reference theta_bg^(0) becomes the source's background encoder. The models must match
-(``model_differences``), checked before any work. The loop drives the object ``setup`` returns:
-``begin`` (source parameters in), ``on_validation`` (metrics row + finetune.json history) and
-``finish`` (final metrics, times, success).
-
-Metrics per seed (theta_0 the loaded source parameters, delta = theta - theta_0, Frobenius norms
-over the trainable leaves of a group; ``DEFINITIONS`` is the reference, written into
-finetune.json): ``whole_rel``, ``decoder_rel`` (the groups of ``decoder_layout``) and, with
-SE2MD, per subband R in [A_S, D_S, ..., D_1] ``subband_norm``, ``subband_rel``, ``subband_share`` =
-||delta_R||^2 / sum_R' ||delta_R'||^2 and ``r_fine`` = share(D_1) + share(D_2) (null without
-per-subband decoders). ``wall_time_s`` runs from ``begin`` to the last step (resumed runs add the
-time before); ``time_to_best_s`` / ``time_to_converge_s`` mark the best validation L1 and the first
-validation within ``converge_tol`` of it. Final success: the loop's rollout evaluation of the last
-step (``config.eval.every`` > 0), else with ``eval_at_end`` ``config.eval.episodes`` rollouts of
-the final parameters after the timed span.
+With ``config.finetune.from_workdir`` seed i starts from source seed i's parameters (and frozen
+collections) at ``config.finetune.checkpoint`` (every seed from a one-seed source); optimizer, step,
+PRNG and best tracking start fresh, and the WPA reference becomes the source's background encoder.
+The models must match (``model_differences``), checked before any work. The loop drives the object
+``setup`` returns: ``begin``, ``on_validation`` (metrics row + finetune.json history), ``finish``.
+The metrics (``whole_rel``, ``decoder_rel``, per-subband norms and shares, ``r_fine``, times to the
+best and to convergence) are defined in ``DEFINITIONS`` (written into finetune.json) and
+docs/finetune.md.
 """
 
 from __future__ import annotations
