@@ -293,10 +293,10 @@ def test_frozen_norms_do_not_move_under_adamw(tiny_resnet_state):
 def test_save_load_round_trip(tmp_path, suffix, tiny_resnet_state, tiny_effnet_state):
     res_vars, _ = tiny_resnet_state
     eff_vars, _ = tiny_effnet_state
-    weights.save_variables(tmp_path / f"r{suffix}", res_vars, "resnet18")
-    weights.save_variables(tmp_path / f"e{suffix}", eff_vars, "efficientnet_b0")
-    assert _tree_equal(weights.load_resnet18_variables(tmp_path / f"r{suffix}"), res_vars)  # width inferred
-    assert _tree_equal(weights.load_efficientnet_b0_variables(tmp_path / f"e{suffix}", **TINY_EFFNET), eff_vars)
+    weights.write_state_dict(tmp_path / f"r{suffix}", weights.variables_to_state_dict(res_vars, "resnet18"))
+    weights.write_state_dict(tmp_path / f"e{suffix}", weights.variables_to_state_dict(eff_vars, "efficientnet_b0"))
+    assert _tree_equal(weights.load_variables(tmp_path / f"r{suffix}", "resnet18"), res_vars)  # width inferred
+    assert _tree_equal(weights.load_variables(tmp_path / f"e{suffix}", "efficientnet_b0", **TINY_EFFNET), eff_vars)
 
 
 def test_torchvision_names_and_layouts(tiny_resnet_state, tiny_effnet_state):
@@ -320,11 +320,11 @@ def test_classifier_and_counters_are_ignored(tmp_path, tiny_resnet_state, tiny_e
     state = dict(res_state, **{"fc.weight": np.zeros((1000, 64), np.float32), "fc.bias": np.zeros(1000, np.float32)})
     state["layer1.0.bn1.num_batches_tracked"] = np.array(7, np.int64)
     weights.write_state_dict(tmp_path / "full.safetensors", state)
-    assert _tree_equal(weights.load_resnet18_variables(tmp_path / "full.safetensors"), res_vars)
+    assert _tree_equal(weights.load_variables(tmp_path / "full.safetensors", "resnet18"), res_vars)
     eff_vars, eff_state = tiny_effnet_state
     state = dict(eff_state, **{"classifier.1.weight": np.zeros((1000, 320), np.float32)})
     weights.write_state_dict(tmp_path / "full_e.npz", state)
-    assert _tree_equal(weights.load_efficientnet_b0_variables(tmp_path / "full_e.npz", **TINY_EFFNET), eff_vars)
+    assert _tree_equal(weights.load_variables(tmp_path / "full_e.npz", "efficientnet_b0", **TINY_EFFNET), eff_vars)
 
 
 def test_bad_weight_files_name_key_shape_and_file(tmp_path, tiny_resnet_state):
@@ -334,25 +334,25 @@ def test_bad_weight_files_name_key_shape_and_file(tmp_path, tiny_resnet_state):
     path = tmp_path / "missing.safetensors"
     weights.write_state_dict(path, missing)
     with pytest.raises(ValueError, match=r"missing\.safetensors[\s\S]*missing key 'layer3\.1\.bn2\.running_mean' \(expected shape \(32,\)\)"):
-        weights.load_resnet18_variables(path)
+        weights.load_variables(path, "resnet18")
 
     extra = dict(state, **{"layer5.0.conv1.weight": np.zeros((3, 3), np.float32)})
     path = tmp_path / "extra.npz"
     weights.write_state_dict(path, extra)
     with pytest.raises(ValueError, match=r"extra\.npz[\s\S]*unexpected key 'layer5\.0\.conv1\.weight' with shape \(3, 3\)"):
-        weights.load_resnet18_variables(path)
+        weights.load_variables(path, "resnet18")
 
     wrong = dict(state, **{"layer1.0.conv2.weight": np.zeros((8, 8, 5, 5), np.float32)})
     path = tmp_path / "wrong.safetensors"
     weights.write_state_dict(path, wrong)
     with pytest.raises(ValueError, match=r"wrong\.safetensors[\s\S]*'layer1\.0\.conv2\.weight' has shape \(8, 8, 5, 5\), expected \(8, 8, 3, 3\)"):
-        weights.load_resnet18_variables(path)
+        weights.load_variables(path, "resnet18")
 
     # A width that does not match the file: every layer is a shape problem, listed with a count.
     path = tmp_path / "ok.safetensors"
     weights.write_state_dict(path, state)
     with pytest.raises(ValueError, match=r"resnet18\(width=16\).*problem\(s\)[\s\S]*\.\.\. and \d+ more"):
-        weights.load_resnet18_variables(path, width=16)
+        weights.load_variables(path, "resnet18", width=16)
 
     with pytest.raises(ValueError, match="unknown arch"):
         weights.load_variables(path, "resnet50")
@@ -402,7 +402,7 @@ def test_cli_convert_and_inspect(tmp_path, capsys, tiny_resnet_state):
     dst = tmp_path / "out.safetensors"
     assert weights.main(["convert", str(src), str(dst), "--arch", "resnet18"]) == 0
     assert "wrote 100 tensors" in capsys.readouterr().out
-    assert _tree_equal(weights.load_resnet18_variables(dst), variables)
+    assert _tree_equal(weights.load_variables(dst, "resnet18"), variables)
     assert "fc.bias" not in weights.read_state_dict(dst)
     assert weights.main(["inspect", str(dst)]) == 0
     assert "layer4.1.bn2.running_var" in capsys.readouterr().out

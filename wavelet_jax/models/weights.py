@@ -45,11 +45,8 @@ FlaxPath = tuple[str, ...]
 def read_state_dict(path: str | Path) -> State:
     """Reads a torchvision-named weight file into ``{name: numpy array}``.
 
-    Raises:
-      FileNotFoundError: no such file.
-      ValueError: unsupported extension, unreadable file, or contents that are not a flat
-        name -> tensor mapping.
-      ImportError: a ``.pth`` / ``.pt`` file while torch is not installed.
+    FileNotFoundError: no such file; ValueError: unsupported extension, unreadable file, or not a
+    name -> tensor mapping; ImportError: a ``.pth`` / ``.pt`` file without torch installed.
     """
     path = Path(path)
     if not path.is_file():
@@ -230,18 +227,9 @@ def _fail(problems: list[str], source: str, model: str) -> None:
 
 
 def state_dict_to_variables(state: Mapping[str, np.ndarray], arch: str, source: str = "<state_dict>", **arch_kwargs: Any) -> dict:
-    """Converts a torchvision state dict to Flax variables ``{"params", "batch_stats"}`` of ``arch``.
-
-    Args:
-      state: ``{torchvision name: array}`` (``read_state_dict``'s result).
-      arch: ``"resnet18"`` or ``"efficientnet_b0"``.
-      source: where ``state`` came from, for error messages (the file name).
-      **arch_kwargs: module options (``width`` for ResNet18; ``width_mult``, ``depth_mult`` for
-        EfficientNet-B0) that must match the file.
-
-    Returns:
-      Nested dict of numpy float32 arrays for the module built with ``norm="frozen_bn"``.
-    """
+    """``{torchvision name: array}`` -> numpy float32 Flax variables ``{"params", "batch_stats"}`` of
+    ``arch`` built with ``norm="frozen_bn"`` and ``arch_kwargs`` (``width``; ``width_mult``,
+    ``depth_mult``), which must match; ``source`` names the file in errors."""
     abstract = abstract_variables(arch, **arch_kwargs)
     flat = traverse_util.flatten_dict(abstract)
     namer = _namer(arch, list(flat))
@@ -291,40 +279,17 @@ def variables_to_state_dict(variables: Mapping[str, Any], arch: str) -> State:
 
 
 def load_variables(path: str | Path, arch: str, **arch_kwargs: Any) -> dict:
-    """Reads a torchvision-named file and converts it for ``arch`` (see ``state_dict_to_variables``).
-
-    For ResNet18 a missing or None ``width`` is taken from the file (``conv1.weight.shape[0]``).
-    """
+    """A torchvision-named file as variables of ``arch`` (see ``state_dict_to_variables``); for
+    ResNet18 a missing or None ``width`` is the file's (``conv1.weight.shape[0]``)."""
     state = read_state_dict(path)
     if arch == "resnet18" and arch_kwargs.get("width") is None:
         arch_kwargs["width"] = int(np.shape(state["conv1.weight"])[0]) if "conv1.weight" in state else 64
     return state_dict_to_variables(state, arch, source=str(path), **arch_kwargs)
 
 
-def load_resnet18_variables(path: str | Path, width: int | None = None) -> dict:
-    """ImageNet ResNet18 trunk -> variables for ``ResNet18(width, norm="frozen_bn")``.
-
-    ``width`` defaults to the file's (``conv1.weight.shape[0]``, 64 for torchvision's weights).
-    """
-    return load_variables(path, "resnet18", width=width)
-
-
-def load_efficientnet_b0_variables(path: str | Path, width_mult: float = 1.0, depth_mult: float = 1.0) -> dict:
-    """ImageNet EfficientNet-B0 features -> variables for ``EfficientNetB0(..., norm="frozen_bn")``."""
-    return load_variables(path, "efficientnet_b0", width_mult=width_mult, depth_mult=depth_mult)
-
-
-def save_variables(path: str | Path, variables: Mapping[str, Any], arch: str) -> None:
-    """Writes frozen-BN variables as a torchvision-named ``.safetensors`` / ``.npz`` file."""
-    write_state_dict(path, variables_to_state_dict(variables, arch))
-
-
 def convert_file(src: str | Path, dst: str | Path, arch: str, **arch_kwargs: Any) -> int:
-    """Validates ``src`` against ``arch`` and writes its trunk weights to ``dst``; returns the tensor count.
-
-    ``dst`` keeps torchvision's names (so the loaders read it like the original) without the
-    classifier and ``num_batches_tracked``.
-    """
+    """Validates ``src`` against ``arch`` and writes its trunk weights, torchvision-named without the
+    classifier and ``num_batches_tracked``, to ``dst``; returns the tensor count."""
     variables = load_variables(src, arch, **arch_kwargs)
     state = variables_to_state_dict(variables, arch)
     write_state_dict(dst, state)
@@ -332,12 +297,8 @@ def convert_file(src: str | Path, dst: str | Path, arch: str, **arch_kwargs: Any
 
 
 def graft_variables(variables: Mapping[str, Any], pretrained: Mapping[str, Any], at: Sequence[str]) -> dict:
-    """Returns ``variables`` with ``pretrained``'s collections placed under module path ``at``.
-
-    Every pretrained leaf must replace an existing leaf of the same shape (so a width or norm
-    mismatch between the file and the model is a ValueError naming the path), and the subtree at
-    ``at`` must have no leaves that ``pretrained`` lacks.
-    """
+    """``variables`` with ``pretrained``'s collections placed under module path ``at``; the leaves must
+    match the subtree's one to one with equal shapes (else a ValueError naming the path)."""
     at = tuple(at)
     result = {name: dict(collection) for name, collection in variables.items()}
     for collection, tree in pretrained.items():
