@@ -34,11 +34,8 @@ PAD_GROUPS = ("left/left_pad", "left/right_pad", "right/left_pad", "right/right_
 
 @dataclasses.dataclass(frozen=True)
 class GeomSpec:
-    """One geom of an object: MJCF shape attributes (type, size, pos, mass...) and collision class.
-
-    collision: "object" (touches pads, table, other objects), "peg" (an object geom that also touches
-    pins) or "pin" (touches peg geoms only: an insertion stop).
-    """
+    """One geom of an object: MJCF shape attributes and collision class: "object" (touches pads,
+    table, objects), "peg" (an object geom that also touches pins) or "pin" (touches pegs only)."""
 
     name: str
     shape: str
@@ -61,16 +58,9 @@ class GeomSpec:
 
 @dataclasses.dataclass(frozen=True)
 class ObjectSpec:
-    """A free rigid object of a task.
-
-    Attributes:
-      name: body name (also the contact group name).
-      geoms: the object's geoms (GeomSpec).
-      x_range, y_range: spawn range of the body origin (world frame, metres).
-      z: spawn height of the body origin (resting on the table).
-      footprint: (hx, hy) half-extent of the object's xy footprint, for non-overlap of spawns.
-      rgba: colour name in scene.RGBA.
-    """
+    """A free rigid object of a task: body (and contact group) name, geoms, spawn ranges of the body
+    origin (world, metres), resting height z, xy half-extents `footprint` (spawns do not overlap) and
+    a colour name in scene.RGBA."""
 
     name: str
     geoms: tuple[GeomSpec, ...]
@@ -111,11 +101,9 @@ def sample_separated(key: jax.Array, lows: np.ndarray, highs: np.ndarray, footpr
                      gap: float = 0.005, candidates: int = 32) -> jax.Array:
     """Uniform xy positions [N, 2] in boxes [lows, highs] whose footprints do not overlap.
 
-    Jittable rejection sampling with a fixed budget: draw `candidates` joint layouts, return the first
-    whose axis-aligned footprints (half-extents `footprints` [N, 2]) are separated by `gap` along x or
-    y for every pair. The first valid draw of a sequence of independent draws is distributed exactly
-    as the uniform distribution over valid layouts; the chance that none is valid is checked when a
-    task is defined (`check_spawn_budget`); should it happen, the first candidate is returned.
+    Jittable rejection sampling: the first of `candidates` layouts whose half-extents `footprints`
+    [N, 2] are pairwise separated by `gap` along x or y (exactly uniform over valid layouts; the
+    chance that none is valid is bounded by `check_spawn_budget`, and then the first is returned).
     """
     lows, highs, footprints = (np.asarray(v, dtype=np.float32) for v in (lows, highs, footprints))
     n = lows.shape[0]
@@ -163,10 +151,7 @@ def check_spawn_budget(objects: Sequence[ObjectSpec], gap: float, candidates: in
 
 @dataclasses.dataclass(frozen=True)
 class ContactGroups:
-    """Static map from geoms to named contact groups (pads, table, objects).
-
-    group_of_geom: int32 [ngeom], the group index of each geom, or len(names) ("none").
-    """
+    """Static map from geoms to named contact groups: group_of_geom int32 [ngeom] (len(names): "none")."""
 
     names: tuple[str, ...]
     group_of_geom: np.ndarray
@@ -192,11 +177,8 @@ class ContactGroups:
             raise KeyError(f"unknown contact group {name!r}; known: {self.names}") from None
 
     def touch_matrix(self, contact_geom1, contact_geom2, contact_dist, tol: float = TOUCH_TOLERANCE, any_by=None):
-        """bool [G+1, G+1] symmetric: whether groups a and b have a contact with dist < tol.
-
-        any_by: how per-contact flags become per-key flags (default ``any_by_key``; the Warp physics
-        passes one that keeps to this environment's contacts, envs/warp_impl.py).
-        """
+        """bool [G+1, G+1] symmetric: whether groups a and b have a contact with dist < tol; `any_by`
+        reduces per-contact flags per key (default ``any_by_key``; see envs/warp_impl.py)."""
         g = len(self.names) + 1
         gog = jnp.asarray(self.group_of_geom)
         key = gog[contact_geom1] * g + gog[contact_geom2]
@@ -211,10 +193,7 @@ def any_by_key(keys: jax.Array, values: jax.Array, size: int) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class Query:
-    """Per-step view of the scene that task rules read: contacts between groups and object poses.
-
-    touch: bool [G+1, G+1]; pos: {object: [3]}; mat: {object: [3, 3]}.
-    """
+    """What task rules read each step: touch_matrix bool [G+1, G+1], pos {object: [3]}, mat {object: [3, 3]}."""
 
     groups: ContactGroups
     touch_matrix: jax.Array
@@ -269,10 +248,7 @@ def latch_stages(stages: jax.Array, conditions: jax.Array) -> jax.Array:
 
 
 def act_reward(levels: Sequence[jax.Array]) -> jax.Array:
-    """ACT-style reward: the highest level k (1-based) whose condition holds now, else 0 (int32).
-
-    levels: 4 bool scalars; ACT assigns them in order so a later level overrides an earlier one.
-    """
+    """ACT-style reward (int32): the last k (1-based) of the 4 bool `levels` that holds now, else 0."""
     r = jnp.int32(0)
     for k, cond in enumerate(levels, start=1):
         r = jnp.where(cond, jnp.int32(k), r)

@@ -1,18 +1,9 @@
 """Bimanual Insertion (ACT): the left arm picks up a socket, the right arm a peg; insert in mid-air.
 
-Objects: a red peg (box 12 x 2 x 2 cm) and a blue socket made of four plates enclosing a 3.6 x 3.6 cm
-channel along x (0.8 cm clearance per side, 1.6 cm in all: the paper's 1-2 cm), with a "pin" box
-(8 x 2 x 2 cm) at the centre of the channel, 2 cm inside each opening. The pin collides with the peg
-only, so it is the stop an inserted peg meets.
-
-Stages (paper columns): Grasp, Contact, Insert.
-  Grasp:   the left gripper touches the socket, the right gripper the peg, and neither object touches
-           the table (both picked up).
-  Contact: the peg touches the socket (a plate or the pin), neither touching the table.
-  Insert:  the peg touches the pin (so it is at least 2 cm deep in the channel, the insertion
-           target) with its axis within 10 degrees of the channel's axis, neither touching the table.
-ACT's reward: 1 both grippers touch their objects; 2 and both off the table; 3 Contact; 4 Insert.
-The paper's 2 cm rule: touching the pin places the peg's tip at the target depth, so it is implied.
+A red peg (box 12 x 2 x 2 cm) and a blue socket of four plates around a 3.6 x 3.6 cm channel along
+x (1.6 cm clearance in all: the paper's 1-2 cm) with a "pin" 2 cm inside each opening that collides
+with the peg only: the stop an inserted peg meets, so touching it implies the paper's 2 cm rule.
+Stages Grasp, Contact, Insert and ACT's reward: docs/envs.md.
 """
 
 import jax.numpy as jnp

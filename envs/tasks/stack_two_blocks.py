@@ -1,19 +1,8 @@
 """Stack Two Blocks (Wavelet Policy): stack a blue block on a red one, then a green block on the blue.
 
-Objects (public release): three 4 cm blocks: red at x in [-0.05, 0.05], y in [0.4, 0.6]; green at
-x in [0.1, 0.2], y in [0.4, 0.5]; blue at x in [0.05, 0.15], y in [0.4, 0.6]. The blue range overlaps
-both others, so spawns are drawn without interpenetration (base.sample_separated).
-
-The public release's reward describes a red-blue-green tower: 1 right touches blue; 2 blue lifted;
-3 blue touches red off the table; 4 green and red both touch blue, and neither blue nor green touches
-the table. The paper's columns, in its order Stack, Lift, Finish (nested), are read as the task's
-sequence:
-  Stack:  the blue block touches the red block and not the table (first block stacked).
-  Lift:   a gripper touches the green block and the green block does not touch the table (second
-          block picked up).
-  Finish: the tower stands: blue on red and green on blue, each within 2 cm of its stacking target
-          (the block below's top centre raised by a half-size) and tilted less than 10 degrees, blue
-          and green off the table, red on it, for HOLD_SECONDS in a row.
+Objects (three 4 cm blocks; blue's spawn range overlaps both others, so spawns are separated) and
+reward as the public release. The paper's columns Stack, Lift, Finish are read as the task's
+sequence (first block stacked, second picked up, tower standing for HOLD_SECONDS): docs/envs.md.
 """
 
 import jax.numpy as jnp

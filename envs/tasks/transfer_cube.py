@@ -1,20 +1,8 @@
 """Transfer Cube (ACT): the right arm picks up a red cube and hands it to the left arm.
 
-Stages (paper columns): Touch, Lift, Transfer.
-  Touch:    a right-gripper pad touches the cube.
-  Lift:     the right gripper touches the cube and the cube does not touch the table.
-  Transfer: the left gripper holds the cube: both left pads touch it, it touches neither the table nor
-            the right gripper, and its bottom is at least 1 cm above the table, for HOLD_SECONDS
-            (5 control steps at 20 Hz) in a row.
-ACT's reward: 1 right touch; 2 right touch and off the table; 3 left touch (attempted transfer);
-4 Transfer as above.
-
-ACT's own stage 4 is "left gripper touches the cube and the cube is off the table", which also fires
-when the cube, dropped by the right gripper, brushes a left finger on its way down. Requiring a
-pinch by both left pads, no help from the right gripper, height, and persistence rules that out: a
-falling cube leaves the fingers within a step or two. The paper's 2 cm / 10 degree rule has no
-target pose to refer to here (the cube's target region is the left gripper), so the semantic hold
-condition is the success rule.
+Stages Touch, Lift, Transfer and ACT's reward: docs/envs.md. Transfer needs a pinch by both left
+pads, no right-gripper contact, 1 cm height, for HOLD_SECONDS: ACT's own "left touches, off the
+table" also fires for a dropped cube brushing a left finger on its way down.
 """
 
 import jax.numpy as jnp

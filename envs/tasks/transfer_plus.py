@@ -1,18 +1,8 @@
 """Transfer Plus (Wavelet Policy): transfer a small blue box and stack it on a red box.
 
-Objects (public release): red box half 0.02 at x in [-0.05, 0.05], y in [0.4, 0.6]; blue box half
-0.015 at x in [0.1, 0.2], y in [0.4, 0.5] (disjoint from the red range: no overlap possible).
-
-Stages (paper columns): Lift, Stack, Finish (nested: each needs the one before).
-  Lift:   the right gripper touches the blue box and the blue box does not touch the table.
-  Stack:  the blue box touches the red box while not touching the table.
-  Finish: the paper's success rule: the blue box rests on the red one, its centre within 2 cm of the
-          stacking target (the red box's top centre raised by the blue half-size), tilted less than
-          10 degrees, touching the red box but not the table, with the red box on the table, for
-          HOLD_SECONDS in a row. A gripper may still touch the box (the public release does not ask
-          for a release); the placement itself must hold for the whole hold time.
-ACT-style reward (public release): 1 right touches blue; 2 and blue off the table; 3 left touches
-blue; 4 blue touches red and blue off the table.
+Objects and reward as the public release. Stages Lift, Stack, Finish: docs/envs.md. Finish is the
+paper's success rule held for HOLD_SECONDS; a gripper may still touch the box (the release asks for
+no release).
 """
 
 import jax.numpy as jnp

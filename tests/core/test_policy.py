@@ -135,8 +135,8 @@ def tiny_fns(tiny_cfg, helpers):
     return {
         "model": model,
         "jit": jit,
-        "encode_world": jit(lambda v, bg: P.encode_world(model, v, bg)),
-        "act": jit(lambda v, i, q, m: P.act(model, v, i, q, m)),
+        "encode_world": jit(lambda v, bg: model.apply(v, bg, method="encode_world")),
+        "act": jit(lambda v, i, q, m: model.apply(v, i, q, m, method="act")),
         "forward": jit(lambda v, i, q, bg: model.apply(v, i, q, bg)),
     }
 

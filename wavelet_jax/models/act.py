@@ -39,11 +39,8 @@ _embed_init = nn.initializers.normal(stddev=1.0)
 
 @dataclasses.dataclass(frozen=True)
 class ACTConfig(ModelConfigMixin):
-    """Every size of the ACT baseline. Frozen and hashable (it is a Linen attribute).
-
-    Defaults are ACT's (architecture reference, "ACT baseline facts") with the paper's chunk
-    H = 40; ``horizon = 100`` is ACT's own chunk.
-    """
+    """Every size of the ACT baseline (frozen, hashable). Defaults are ACT's with the paper's chunk
+    H = 40 (ACT's own: 100)."""
 
     # Observation / action sizes.
     image_size: tuple[int, int] = (480, 640)  # (H, W) of every camera image
@@ -142,11 +139,8 @@ class DetrEncoder(nn.Module):
 
 
 class DetrDecoder(nn.Module):
-    """``num_layers`` ``DetrDecoderLayer``s; returns ``norm(output of layer 0)`` as ACT does.
-
-    Layers 1.. are built (for ACT's nominal 7-layer parameter count) and evaluated, but their
-    output is discarded, so under ``jit`` XLA removes their computation.
-    """
+    """``num_layers`` ``DetrDecoderLayer``s; returns ``norm(output of layer 0)`` as ACT does (the
+    later layers only count as parameters: under ``jit`` XLA removes their unused computation)."""
 
     cfg: ACTConfig
     num_layers: int
@@ -199,8 +193,6 @@ class ACT(nn.Module):
         self.cvae_encoder = DetrEncoder(cfg, cfg.cvae_layers)
         self.latent_proj = nn.Dense(2 * cfg.latent_dim, dtype=dt)
 
-    # ----------------------------------------------------------------------------------------
-
     def posterior(self, qpos: jax.Array, actions: jax.Array, is_pad: jax.Array | None, train: bool = False):
         """CVAE encoder: qpos ``[B, D_q]``, actions ``[B, H, D]``, is_pad ``[B, H]`` ->
         ``(mu, logvar)``, float32 ``[B, latent_dim]`` each."""
@@ -249,12 +241,9 @@ class ACT(nn.Module):
         return self.action_head(hs).astype(jnp.float32)
 
     def __call__(self, images, qpos, actions, is_pad=None, train: bool = False):
-        """Training forward -> ``(actions_hat [B, H, D], mu [B, Z], logvar [B, Z])``.
-
-        ``train=True`` samples z from the posterior (reparameterisation, rng stream "latent");
-        ``train=False`` decodes with the prior mean z = 0, the test-time path, so validation
-        judges the policy that is deployed (mu and logvar are still returned for the KL).
-        """
+        """Training forward -> ``(actions_hat [B, H, D], mu [B, Z], logvar [B, Z])``. ``train=True``
+        samples z from the posterior (rng stream "latent"); ``train=False`` decodes the deployed
+        policy's z = 0 (mu and logvar still returned for the KL)."""
         cfg = self.cfg
         cfg.check_images(images, "images")
         b = images.shape[0]

@@ -73,13 +73,9 @@ def make_norm(norm: str, channels: int, dtype: Any, name: str) -> nn.Module:
 
 def make_conv(features: int, kernel: int, stride: int, padding: int, dtype: Any, name: str, use_bias: bool = False,
               groups: int = 1) -> nn.Module:
-    """A square convolution with PyTorch's symmetric explicit zero padding (never "SAME").
-
-    PyTorch pads ``padding`` pixels on every side; XLA's "SAME" would pad strided convolutions
-    asymmetrically and shift the output grid, so the pads are given explicitly. ``groups``: XLA's
-    grouped convolution (``groups = features``: depthwise, kernel ``[k, k, 1, C]``). Vmapped over
-    seeds, an ungrouped one runs one plain convolution per seed (``wavelet_jax.models.seed_conv``).
-    """
+    """A square convolution with PyTorch's symmetric explicit zero padding (XLA's "SAME" pads strided
+    convolutions asymmetrically). ``groups = features`` is depthwise (kernel ``[k, k, 1, C]``); the
+    convolution is ``seed_conv.conv_general_dilated``."""
     return nn.Conv(features, (kernel, kernel), (stride, stride), ((padding, padding), (padding, padding)),
                    use_bias=use_bias, feature_group_count=groups, dtype=dtype, param_dtype=jnp.float32,
                    kernel_init=conv_init, conv_general_dilated=seed_conv.conv_general_dilated, name=name)
@@ -88,15 +84,10 @@ def make_conv(features: int, kernel: int, stride: int, padding: int, dtype: Any,
 def space_to_depth_conv7x7s2(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """ResNet's stem convolution (7x7, stride 2, zero padding 3) as a 4x4 stride-1 convolution.
 
-    ``x [B, H, W, C]`` and ``kernel [7, 7, C, F]`` -> ``[B, ceil(H/2), ceil(W/2), F]``, the same sum of
-    products as ``lax.conv_general_dilated(x, kernel, (2, 2), ((3, 3), (3, 3)))`` in another order.
-    The padded input is cut into 2x2 pixel blocks stacked along the channels (``[B, H'/2, W'/2, 4C]``)
-    and the kernel, padded to 8x8 with zeros, into the matching 4x4 kernel of ``4C`` channels: output
-    pixel ``i`` reads padded rows ``2i .. 2i+7`` either way. A 3-channel stride-2 convolution uses
-    tensor cores poorly on a GPU; the rearranged one has 12 channels (16 with zero ones, the multiple
-    of 8 that cuDNN's tensor-core kernels read, so that it does not pad the input itself) and stride 1.
-    The kernel keeps its 7x7 shape (torchvision's). Vmapped over seeds it runs one plain convolution
-    per seed, as ``make_conv`` does.
+    ``x [B, H, W, C]``, ``kernel [7, 7, C, F]`` -> ``[B, ceil(H/2), ceil(W/2), F]``, the sums of
+    ``lax.conv_general_dilated(x, kernel, (2, 2), ((3, 3), (3, 3)))`` in another order: 2x2 pixel
+    blocks of the padded input stacked as channels against the 8x8-padded kernel cut the same way
+    (a 3-channel stride-2 convolution uses a GPU's tensor cores poorly).
     """
     b, h, w, c = x.shape
     kh, kw, kc, f = kernel.shape
@@ -129,15 +120,9 @@ def count_params(params: Mapping[str, Any]) -> int:
 
 
 def trainable_mask(variables: Mapping[str, Any]) -> dict:
-    """Bool pytree shaped like ``variables["params"]``: False for frozen-BatchNorm scale/bias.
-
-    A norm layer counts as frozen BatchNorm when its module path also appears in
-    ``variables["batch_stats"]`` (only ``norm="frozen_bn"`` layers have running statistics), so this
-    works on any model that nests the backbones anywhere. Everything else is True (trainable).
-
-    Use it with ``optax.multi_transform`` (see ``with_frozen_norms``), not with ``optax.masked``:
-    ``masked`` passes the raw gradient through for masked-out leaves, which would still move them.
-    """
+    """Bool pytree shaped like ``variables["params"]``: False for the scale/bias of modules that also
+    have ``batch_stats`` (frozen BatchNorm). Use it with ``optax.multi_transform`` (``with_frozen_norms``),
+    not ``optax.masked``, which passes the raw gradient of masked-out leaves through."""
     params = variables["params"]
     stats = variables.get("batch_stats", {})
     frozen_modules = {path[:-1] for path in traverse_util.flatten_dict(dict(stats))}
@@ -146,11 +131,8 @@ def trainable_mask(variables: Mapping[str, Any]) -> dict:
 
 
 def with_frozen_norms(tx: optax.GradientTransformation, variables: Mapping[str, Any]) -> optax.GradientTransformation:
-    """Wraps ``tx`` so that frozen-BatchNorm scale/bias get zero updates (no weight decay either).
-
-    ``variables`` is the full variable dict (``params`` and ``batch_stats``); the returned
-    transformation is initialised and applied on ``variables["params"]`` as usual.
-    """
+    """``tx`` with zero updates (no weight decay either) for frozen-BatchNorm scale/bias, applied on
+    ``variables["params"]``; ``variables`` holds ``params`` and ``batch_stats``."""
     labels = jax.tree.map(lambda trainable: "trainable" if trainable else "frozen", trainable_mask(variables))
     return optax.multi_transform({"trainable": tx, "frozen": optax.set_to_zero()}, labels)
 

@@ -35,8 +35,7 @@ from wavelet_jax.models.transformer import (
 )
 from wavelet_jax.models.weights import graft_variables
 
-__all__ = ["PolicyConfig", "WaveletPolicy", "encode_world", "act", "backbone_paths", "with_pretrained_backbones"]
-
+__all__ = ["PolicyConfig", "WaveletPolicy", "backbone_paths", "with_pretrained_backbones"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,10 +183,7 @@ class WaveletPolicy(nn.Module):
     # World Prior Memory (once per rollout)
 
     def encode_world(self, backgrounds: jax.Array, train: bool = False) -> jax.Array:
-        """Background images ``[B, C, H, W, 3]`` -> memory tokens ``M_wp [B, K, d]``.
-
-        Without WPM (``use_wpm=False``) returns an empty ``[B, 0, d]`` memory.
-        """
+        """Background images ``[B, C, H, W, 3]`` -> memory tokens ``M_wp [B, K, d]`` (``[B, 0, d]`` without WPM)."""
         cfg = self.cfg
         cfg.check_images(backgrounds, "backgrounds")
         b = backgrounds.shape[0]
@@ -285,10 +281,8 @@ class WaveletPolicy(nn.Module):
                  train: bool = False, background_index: jax.Array | None = None) -> jax.Array:
         """Training / full forward: ``encode_world`` then ``act`` -> actions ``[B, H, D]``.
 
-        ``backgrounds`` may be None only without WPM. With ``background_index`` (int ``[B]``),
-        ``backgrounds`` holds U distinct images ``[U, C, H, W, 3]`` and sample b uses image
-        ``background_index[b]``: each is encoded once, and the gradient is the same as with the
-        images repeated per sample.
+        ``backgrounds`` may be None only without WPM. With ``background_index`` (int ``[B]``) it holds
+        U distinct images ``[U, C, H, W, 3]``, sample b using ``background_index[b]`` (encoded once each).
         """
         if backgrounds is None:
             if self.cfg.use_wpm:
@@ -301,33 +295,17 @@ class WaveletPolicy(nn.Module):
         return self.act(images, qpos, memory, train=train)
 
 
-def encode_world(model: WaveletPolicy, variables, backgrounds: jax.Array) -> jax.Array:
-    """Functional form of ``model.encode_world`` (inference): -> memory ``[B, K, d]``."""
-    return model.apply(variables, backgrounds, method="encode_world")
-
-
-def act(model: WaveletPolicy, variables, images: jax.Array, qpos: jax.Array, memory: jax.Array | None) -> jax.Array:
-    """Functional form of ``model.act`` (inference): -> actions ``[B, H, D]``."""
-    return model.apply(variables, images, qpos, memory, method="act")
-
-
 def backbone_paths(cfg) -> dict[str, tuple[tuple[str, ...], ...]]:
-    """Where the CNNs sit in a model's variable collections (``params`` / ``batch_stats``; a
-    ``PolicyConfig``, or an ``ACTConfig``, which has no background encoder).
-
-    ``{"resnet18": (("backbones_0",), ...) or (("backbone",),), "efficientnet_b0":
-    (("world_memory", "background_encoder"),) or ()}``.
-    """
+    """Module paths of the CNNs in a ``PolicyConfig``'s or ``ACTConfig``'s variable collections:
+    ``{"resnet18": (("backbones_0",), ...) or (("backbone",),), "efficientnet_b0": (...) or ()}``."""
     resnets = (("backbone",),) if cfg.shared_backbone else tuple((f"backbones_{i}",) for i in range(cfg.num_cameras))
     effnets = (("world_memory", "background_encoder"),) if getattr(cfg, "use_wpm", False) else ()
     return {"resnet18": resnets, "efficientnet_b0": effnets}
 
 
 def with_pretrained_backbones(variables: Mapping[str, Any], cfg, resnet18=None, efficientnet_b0=None) -> dict:
-    """Copy separately loaded CNN variables (e.g. ``weights.load_variables(...)``, ImageNet) into the
-    policy's variables: ``resnet18`` into every camera's trunk, ``efficientnet_b0`` into the
-    background encoder (``weights.graft_variables``: a structure or shape mismatch is a ValueError
-    naming the path)."""
+    """``variables`` with ``resnet18`` grafted into every camera's trunk and ``efficientnet_b0`` into the
+    background encoder (``weights.graft_variables``: a mismatch is a ValueError naming the path)."""
     out = dict(variables)
     for arch, src in (("resnet18", resnet18), ("efficientnet_b0", efficientnet_b0)):
         if src is None:

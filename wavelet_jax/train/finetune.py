@@ -52,11 +52,8 @@ def subband_names(levels: int) -> tuple[str, ...]:
 
 @dataclasses.dataclass(frozen=True)
 class DecoderLayout:
-    """Where the decoder parameters sit in ``variables["params"]`` (top-level keys).
-
-    ``decoder``: every key of the decoder group. ``subbands``: the keys (a subset of ``decoder``)
-    whose leaves carry a leading subband axis, in the order ``names``; empty without SE2MD.
-    """
+    """Top-level ``variables["params"]`` keys of the decoder group, and those of them (``subbands``)
+    whose leaves carry a leading subband axis in the order ``names`` (empty without SE2MD)."""
 
     decoder: tuple[str, ...]
     subbands: tuple[str, ...] = ()
@@ -92,13 +89,11 @@ def method_label(config: Mapping[str, Any]) -> str:
 
 
 def update_sq_norms(params, init, layout: DecoderLayout, trainable=None) -> dict[str, jax.Array]:
-    """Squared norms of ``delta = params - init`` and of ``init`` for ONE seed (no seed axis).
+    """Squared norms of ``delta = params - init`` and of ``init`` for ONE seed (jit / vmap it).
 
-    ``params`` / ``init``: parameter trees of equal structure (``variables["params"]``);
-    ``trainable``: optional bool tree of the same structure, False leaves (frozen BatchNorm) are
-    left out of every group. -> {"delta_model", "init_model", "delta_decoder", "init_decoder"}
-    (float32 scalars) and, with subbands, {"delta_subband", "init_subband"} (float32 [R]).
-    Pure jnp: jit / vmap it over a seed axis.
+    ``trainable``: optional bool tree like ``params``; False leaves count in no group. ->
+    {"delta_model", "init_model", "delta_decoder", "init_decoder"} (float32 scalars) and, with
+    subbands, {"delta_subband", "init_subband"} (float32 [R]).
     """
     for key in layout.decoder:
         if key not in params:
@@ -148,11 +143,8 @@ def _ratio(a: float, b: float) -> float:
 
 
 def summarize(sq: Mapping[str, Any], layout: DecoderLayout) -> list[dict[str, Any]]:
-    """Per-seed metrics from ``update_sq_norms`` output with a leading seed axis (numpy or jax).
-
-    -> one dict per seed: whole_norm, whole_rel, decoder_norm, decoder_rel, and with subbands
-    subband_norm / subband_rel / subband_share ({name: value}) and r_fine; without, r_fine = None.
-    """
+    """One metrics dict per seed from ``update_sq_norms`` output with a leading seed axis: whole_/decoder_
+    norm and rel, and subband_norm / _rel / _share ({name: value}) and r_fine (None without subbands)."""
     get = {k: np.asarray(jax.device_get(v), np.float64) for k, v in sq.items()}
     rows = []
     for i in range(get["delta_model"].shape[0]):
@@ -260,11 +252,8 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike, make_ev
 
 
 class FineTuning:
-    """Starts a run from a source workdir's parameters and records the adaptation metrics.
-
-    See the module docstring for the hooks and the metrics; ``finetune.json`` in the workdir holds
-    the source, the definitions, one entry per validation (``history``) and the ``final`` entry.
-    """
+    """Starts a run from a source workdir's parameters and records the adaptation metrics in
+    ``finetune.json`` (source, definitions, one ``history`` entry per validation, ``final``)."""
 
     def __init__(self, config: ml_collections.ConfigDict, workdir: str | os.PathLike, make_evaluator=None):
         self.config = config
@@ -311,12 +300,8 @@ class FineTuning:
         self.path = self.workdir / FILENAME
         self.record = self._t0 = self._norms = self._init_params = self._pdef = None
 
-
     def begin(self, state, start_step: int, pdef, tx):
-        """Loads the source parameters; a fresh run (``start_step`` == 0) starts from them.
-
-        ``state``: the run's TrainState with a leading seed axis. -> the state to train.
-        """
+        """Loads the source parameters; a fresh run (``start_step`` == 0) starts its TrainState from them."""
         t_begin = time.time()
         try:
             src = ckpt.load_policy(self.source_dir, self.checkpoint, seeds=self.seed_index)
@@ -383,7 +368,6 @@ class FineTuning:
 
     def _metrics(self, params) -> list[dict]:
         return summarize(self._norms(params, self._init_params), self.layout)
-
 
     def on_validation(self, step: int, state, writer) -> None:
         """After each validation (``state`` already holds the updated best): a ``finetune`` row in
