@@ -1,12 +1,8 @@
 """The trained parameters as one flat float32 vector (the train state's only parameter layout).
 
-``FlatParams`` holds every leaf of the parameter tree, raveled, in tree order, in one vector (each
-leaf starting at a multiple of ``ALIGN`` entries), with the tree's ``FlatLayout`` as static data.
-``FlatLayout.unflatten`` gives the tree back (its transpose is one concatenation, so the gradient is
-one vector too), and the optimiser updates the vector in one elementwise pass.
-
-  fp = FlatParams.of(params)                # FlatParams(flat=f32[P], layout=FlatLayout.of(params))
-  params = fp.tree()                        # the tree again (leading axes, e.g. seeds, kept)
+``FlatParams.of(params)`` ravels every leaf in tree order into one vector (each leaf at a multiple of
+``ALIGN`` entries) with the static ``FlatLayout``; ``.tree()`` gives the tree back through one split,
+whose transpose is one concatenation, so the gradient is one vector too.
 """
 
 from __future__ import annotations

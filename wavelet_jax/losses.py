@@ -27,11 +27,8 @@ LAMBDA_WPA = 0.01
 
 
 def masked_l1(pred: jax.Array, target: jax.Array, is_pad: jax.Array | None = None) -> jax.Array:
-    """Mean absolute error over the valid entries of an action chunk ``pred, target [B, H, D]``.
-
-    ``is_pad`` (bool ``[B, H]``, None = all valid) marks chunk steps past the episode end (excluded).
-    Returns the float32 scalar ``sum(|pred - target| * valid) / (D * #valid steps)``; 0 if nothing is valid.
-    """
+    """float32 ``sum(|pred - target| * valid) / (D * #valid steps)`` over ``[B, H, D]`` chunks (0 if none
+    is valid); ``is_pad`` (bool ``[B, H]``, None = all valid) marks steps past the episode end."""
     if pred.shape != target.shape:
         raise ValueError(f"masked_l1: pred shape {pred.shape} differs from target shape {target.shape}")
     err = jnp.abs(pred.astype(jnp.float32) - target.astype(jnp.float32))
@@ -45,11 +42,7 @@ def masked_l1(pred: jax.Array, target: jax.Array, is_pad: jax.Array | None = Non
 
 
 def safe_norm(sq: jax.Array) -> jax.Array:
-    """``sqrt(sq)`` with a finite (zero) gradient at ``sq == 0``.
-
-    A plain sqrt has an infinite derivative at 0, and the chain rule then gives NaN (inf * 0) for
-    the parameters; the double ``where`` keeps the untaken branch's gradient out.
-    """
+    """``sqrt(sq)`` with a zero (not NaN) gradient at ``sq == 0`` (the double ``where``)."""
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
@@ -78,12 +71,8 @@ def relative_drift(params, params_init, eps: float = WPA_EPS) -> jax.Array:
 
 
 def wpa_loss(bg_params, bg_params_init, rho_l: float = RHO_L, rho_u: float = RHO_U, eps: float = WPA_EPS) -> jax.Array:
-    """World-prior adaptation loss: ``max(0, rho_l - r)**2 + max(0, r - rho_u)**2``.
-
-    Args:
-      bg_params: the background encoder's current parameters (any pytree).
-      bg_params_init: their values at initialisation (same structure; treated as constants).
-    """
+    """World-prior adaptation loss ``max(0, rho_l - r)**2 + max(0, r - rho_u)**2`` of the background
+    encoder's parameters against their initial values (constants)."""
     return _band_penalty(relative_drift(bg_params, bg_params_init, eps), rho_l, rho_u)
 
 
@@ -102,11 +91,8 @@ def background_params(params: Mapping[str, Any]):
 def policy_loss(pred: jax.Array, target: jax.Array, is_pad: jax.Array | None, params: Mapping[str, Any], bg_params_init,
                 lambda_wpa: float = LAMBDA_WPA, rho_l: float = RHO_L, rho_u: float = RHO_U,
                 eps: float = WPA_EPS) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """``L = L_act + lambda_wpa * L_wpa`` -> (loss, metrics).
-
-    Only ``params["world_memory"]["background_encoder"]`` enters r_bg; ``bg_params_init`` is the
-    same subtree at initialisation (None when the model has no WPM; then L_wpa = 0).
-    """
+    """``L = L_act + lambda_wpa * L_wpa`` -> (loss, metrics); r_bg over ``background_params(params)``
+    against ``bg_params_init`` (None without WPM: L_wpa = 0)."""
     l_act = masked_l1(pred, target, is_pad)
     bg = background_params(params)
     if bg is None or bg_params_init is None:

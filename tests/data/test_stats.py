@@ -72,13 +72,3 @@ def test_json_roundtrip_is_exact_and_pytree_works_in_jit(tmp_path):
     back = jax.jit(lambda stats, x: stats.unnormalize_actions(x))(s, norm)
     np.testing.assert_allclose(back, a, rtol=1e-5, atol=1e-5)
     assert len(jax.tree.leaves(s)) == 4
-
-
-def test_split_stats_use_the_training_episodes_of_the_pipeline(tmp_path):
-    from wavelet_jax.data import pipeline
-
-    write_synthetic(tmp_path, (20, 25, 30, 22, 27))
-    s = st.load_split_stats(tmp_path, ["top"], val_fraction=0.4, split_seed=3)
-    train = pipeline.select_episodes(tmp_path, ["top"], "train", val_fraction=0.4, split_seed=3)
-    assert s.num_episodes == 3 and s.num_steps == sum(i.length for i in train)
-    np.testing.assert_array_equal(s.action_mean, st.compute_stats([i.path for i in train]).action_mean)

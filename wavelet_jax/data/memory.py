@@ -1,10 +1,8 @@
 """Sampling batches from arrays held in (accelerator) memory, as an alternative to the grain loader.
 
-``load_arrays`` reads a split into stacked numpy arrays (episodes padded to the longest length);
-the jittable ``sample_batch(key, arrays, batch_size, horizon)`` draws (episode, t) uniformly over
-all valid timesteps, the grain pipeline's distribution, with replacement, and gathers the
-"Batches" dict on the device. For the same (episode, t), ``gather_samples`` equals
-``pipeline.EpisodeSource.sample``. Seed-parallel: ``jax.vmap`` over one key per seed.
+``sample_batch`` draws (episode, t) with replacement from the grain pipeline's distribution and
+gathers the "Batches" dict on the device (``gather_samples`` equals ``pipeline.EpisodeSource.sample``
+for the same (episode, t)); vmap it over one key per seed.
 """
 
 from __future__ import annotations
@@ -22,25 +20,14 @@ from wavelet_jax.data import episodes as ep
 from wavelet_jax.data import pipeline
 
 
-def load_arrays(
-    data_dir: str | os.PathLike,
-    cameras: Sequence[str],
-    split: str = "train",
-    *,
-    val_fraction: float = 0.2,
-    split_seed: int = 0,
-    image_size: tuple[int, int] | None = None,
-    max_bytes: int | None = None,
-    progress: bool = True,
-) -> dict[str, np.ndarray]:
-    """Reads the episodes of ``split`` into stacked arrays (same split as the grain pipeline).
+def load_arrays(data_dir: str | os.PathLike, cameras: Sequence[str], split: str = "train", *,
+                val_fraction: float = 0.2, split_seed: int = 0, image_size: tuple[int, int] | None = None,
+                max_bytes: int | None = None, progress: bool = True) -> dict[str, np.ndarray]:
+    """Reads the episodes of ``split`` (the grain pipeline's split) into stacked arrays.
 
-    Returns (E episodes, Tm = longest length, C cameras; images at ``image_size``, default the first
-    episode's):
-      images uint8 [E, Tm, C, H, W, 3] (zeros past each length), qpos f32 [E, Tm, Dq],
-      actions f32 [E, Tm, Da], lengths int32 [E], and the backgrounds (stored background or first
-      frame) as the distinct ones, background_unique uint8 [U, C, H, W, 3], with background_index
-      int32 [E]: episode e's is ``background_unique[background_index[e]]``.
+    E episodes, Tm the longest length, images at ``image_size`` (default the first episode's): images
+    uint8 [E, Tm, C, H, W, 3] (zeros past each length), qpos f32 [E, Tm, Dq], actions f32 [E, Tm, Da],
+    lengths int32 [E], background_unique uint8 [U, C, H, W, 3] and background_index int32 [E].
     Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
     """
     infos = pipeline.select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed)
@@ -76,8 +63,7 @@ def load_arrays(
 
 def distinct_backgrounds(background: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-episode backgrounds ``[E, ...]`` -> (distinct ones ``[U, ...]`` in order of first
-    appearance, index ``int32 [E]`` into them). A simulated task renders the same object-free scene
-    for every episode, so U is 1 there."""
+    appearance, index ``int32 [E]`` into them)."""
     _, first, index = np.unique(background.reshape(len(background), -1), axis=0, return_index=True,
                                 return_inverse=True)
     order = np.argsort(first)  # distinct backgrounds in order of first appearance
@@ -85,12 +71,8 @@ def distinct_backgrounds(background: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
-    """The batch dict of samples (episode[b], t[b]); episode, t int [B]. jit-safe (horizon static).
-
-    Returns the "Batches" dict; when ``arrays`` holds fewer distinct backgrounds U than B,
-    "background" is those U images, with "background_index" int32 [B] naming each sample's (the
-    policy then encodes U images, not B).
-    """
+    """The "Batches" dict of samples (episode[b], t[b]) (int [B]; horizon static); with fewer distinct
+    backgrounds U than B, "background" is those U with "background_index" int32 [B]."""
     episode = jnp.asarray(episode, jnp.int32)
     t = jnp.asarray(t, jnp.int32)
     images, actions = jnp.asarray(arrays["images"]), jnp.asarray(arrays["actions"])
@@ -114,11 +96,7 @@ def gather_samples(arrays, episode, t, horizon: int) -> dict[str, jax.Array]:
 
 @functools.partial(jax.jit, static_argnames=("batch_size", "horizon"))
 def sample_batch(key: jax.Array, arrays, batch_size: int, horizon: int) -> dict[str, jax.Array]:
-    """Draws B (episode, t) uniformly over all valid timesteps and gathers their batch dict.
-
-    Every valid timestep of every episode has probability 1 / sum(lengths), like one draw of the
-    grain pipeline's flat (episode, t) index.
-    """
+    """Draws B (episode, t), each valid timestep with probability 1 / sum(lengths), and gathers them."""
     lengths = jnp.asarray(arrays["lengths"], jnp.int32)
     ends = jnp.cumsum(lengths)  # [E]
     flat = jax.random.randint(key, (batch_size,), 0, ends[-1])

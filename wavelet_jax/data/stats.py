@@ -139,20 +139,12 @@ def _describe_change(stored: list[dict], current: list[dict]) -> str:
     return "; ".join(parts) or "episode order differs"
 
 
-def load_or_compute_stats(
-    data_dir: str | os.PathLike,
-    episodes: Sequence[str | os.PathLike],
-    *,
-    on_change: str = "recompute",
-    std_floor: float = STD_FLOOR,
-    filename: str = STATS_FILENAME,
-) -> NormStats:
-    """Statistics of ``episodes`` (normally the training split), cached in ``data_dir/filename``.
-
-    The cached file is used when its episode names, lengths and content hashes and its std floor
-    match; otherwise the statistics are recomputed and the file rewritten atomically, or, with
-    ``on_change="error"``, an ``EpisodeError`` says what changed.
-    """
+def load_or_compute_stats(data_dir: str | os.PathLike, episodes: Sequence[str | os.PathLike], *,
+                          on_change: str = "recompute", std_floor: float = STD_FLOOR,
+                          filename: str = STATS_FILENAME) -> NormStats:
+    """Statistics of ``episodes`` (normally the training split), cached in ``data_dir/filename``: the
+    cache is used when its episode names, lengths, hashes and std floor match, else recomputed and
+    rewritten atomically (``on_change="error"``: an ``EpisodeError`` says what changed)."""
     if on_change not in ("recompute", "error"):
         raise ValueError(f"on_change must be 'recompute' or 'error', got {on_change!r}")
     stats_path = Path(data_dir) / filename
@@ -178,18 +170,3 @@ def load_or_compute_stats(
         {"format": _FORMAT, "std_floor": float(std_floor), "episodes": current, "stats": stats.to_dict()},
     )
     return stats
-
-
-def load_split_stats(
-    data_dir: str | os.PathLike,
-    cameras: Sequence[str],
-    *,
-    val_fraction: float = 0.2,
-    split_seed: int = 0,
-    on_change: str = "recompute",
-) -> NormStats:
-    """``load_or_compute_stats`` over the training split that the pipeline uses for these arguments."""
-    from wavelet_jax.data import pipeline  # grain is not needed by the rest of this module
-
-    train = pipeline.select_episodes(data_dir, cameras, "train", val_fraction=val_fraction, split_seed=split_seed)
-    return load_or_compute_stats(data_dir, [i.path for i in train], on_change=on_change)

@@ -1,9 +1,7 @@
 """Post-norm Transformer blocks (ReLU feed-forward, dropout) and fixed sine positional encodings.
 
-The layers follow the PyTorch ``nn.TransformerEncoderLayer`` / ``nn.TransformerDecoderLayer``
-arrangement that the ACT family uses (post-norm, ReLU, dropout on attention weights, on each
-residual branch and inside the feed-forward). A stack of identical layers is a fully unrolled
-``nn.scan`` (parameters stacked on a leading axis under ``layers``), optionally rematerialised.
+Layers are arranged as PyTorch's ``nn.TransformerEncoderLayer`` / ``nn.TransformerDecoderLayer`` (as
+in ACT); a stack is a fully unrolled ``nn.scan`` (parameters on a leading axis under ``layers``).
 """
 
 from __future__ import annotations
@@ -17,18 +15,8 @@ import numpy as np
 
 Dtype = Any
 
-__all__ = [
-    "attention",
-    "sine_encoding_1d",
-    "sine_encoding_2d",
-    "FeedForward",
-    "EncoderLayer",
-    "DecoderLayer",
-    "TransformerEncoder",
-    "TransformerDecoder",
-    "ParallelDecoders",
-    "CrossAttentionBlock",
-]
+__all__ = ["attention", "sine_encoding_1d", "sine_encoding_2d", "FeedForward", "EncoderLayer", "DecoderLayer",
+           "TransformerEncoder", "TransformerDecoder", "ParallelDecoders", "CrossAttentionBlock"]
 
 
 def sine_encoding_1d(length: int, dim: int, temperature: float = 10000.0) -> np.ndarray:
@@ -93,15 +81,17 @@ def attention(name, num_heads, d_model, dropout, deterministic, dtype, kernel_in
                                            kernel_init=kernel_init, name=name)
 
 
-class EncoderLayer(nn.Module):
-    """Post-norm self-attention layer; ``__call__(x [B, N, d], _) -> (x, None)`` (scan-shaped)."""
-
+class _LayerFields(nn.Module):
     d_model: int
     num_heads: int
     ff_dim: int
     dropout: float
     deterministic: bool
     dtype: Dtype = jnp.float32
+
+
+class EncoderLayer(_LayerFields):
+    """Post-norm self-attention layer; ``__call__(x [B, N, d], _) -> (x, None)`` (scan-shaped)."""
 
     @nn.compact
     def __call__(self, x, _=None):
@@ -113,22 +103,13 @@ class EncoderLayer(nn.Module):
         return x, None
 
 
-class DecoderLayer(nn.Module):
+class DecoderLayer(_LayerFields):
     """Post-norm decoder layer: self-attention, cross-attention to ``memory``, feed-forward.
 
-    ``__call__(x [B, n, d], (memory [B, N, d], valid [n] bool or None, pos [n, d] or None)) -> (x, None)``
-    (scan-shaped; memory, mask and positions broadcast). ``valid`` marks real query tokens; padded
-    ones are hidden from the self-attention keys, so the real tokens' outputs do not depend on the
-    padding. ``pos`` (optional) is added to the queries and keys of the self-attention and to the
-    queries of the cross-attention (DETR's placement), values unchanged.
+    ``__call__(x [B, n, d], (memory [B, N, d], valid [n] bool or None, pos [n, d] or None)) -> (x, None)``.
+    Padded queries (``valid`` False) are hidden from the self-attention keys; ``pos`` is added to the
+    self-attention queries and keys and the cross-attention queries (DETR's placement).
     """
-
-    d_model: int
-    num_heads: int
-    ff_dim: int
-    dropout: float
-    deterministic: bool
-    dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, context):
@@ -167,10 +148,7 @@ def _run_layers(layer_cls, num_layers: int, remat: bool, args: tuple, x, context
     return x
 
 
-class TransformerEncoder(nn.Module):
-    """``num_layers`` post-norm ``EncoderLayer``s: ``[B, N, d] -> [B, N, d]``; parameters under
-    ``layers`` (leading axis ``num_layers``)."""
-
+class _StackFields(nn.Module):
     num_layers: int
     d_model: int
     num_heads: int
@@ -178,6 +156,11 @@ class TransformerEncoder(nn.Module):
     dropout: float = 0.1
     remat: bool = False
     dtype: Dtype = jnp.float32
+
+
+class TransformerEncoder(_StackFields):
+    """``num_layers`` post-norm ``EncoderLayer``s: ``[B, N, d] -> [B, N, d]``; parameters under
+    ``layers`` (leading axis ``num_layers``)."""
 
     @nn.compact
     def __call__(self, x, deterministic: bool = True):
@@ -187,19 +170,9 @@ class TransformerEncoder(nn.Module):
         return _run_layers(EncoderLayer, self.num_layers, self.remat, args, x, None)
 
 
-class TransformerDecoder(nn.Module):
-    """``num_layers`` post-norm ``DecoderLayer``s: ``(x [B, n, d], memory [B, N, d]) -> [B, n, d]``.
-
-    ``valid`` (bool ``[n]``, optional) marks real query tokens when ``x`` is padded.
-    """
-
-    num_layers: int
-    d_model: int
-    num_heads: int
-    ff_dim: int
-    dropout: float = 0.1
-    remat: bool = False
-    dtype: Dtype = jnp.float32
+class TransformerDecoder(_StackFields):
+    """``num_layers`` post-norm ``DecoderLayer``s: ``(x [B, n, d], memory [B, N, d]) -> [B, n, d]``;
+    ``valid`` (bool ``[n]``, optional) marks real query tokens when ``x`` is padded."""
 
     @nn.compact
     def __call__(self, x, memory, deterministic: bool = True, valid=None, pos=None):
@@ -231,11 +204,9 @@ class _DecoderWithMode(nn.Module):
 class ParallelDecoders(nn.Module):
     """``num_decoders`` independent decoders (own weights each) run as one vmapped computation.
 
-    ``__call__(x [n, B, L, d], memory [B, N, d], valid [n, L] bool) -> [n, B, L, d]``: decoder ``i``
-    reads ``x[i]`` (sequences padded to a common length ``L``, ``valid`` marking the real tokens)
-    and attends to the same memory. Equal to ``n`` separate decoders on the unpadded sequences, but
-    compiled once and launched as batched kernels. Parameters sit under ``decoders/decoder`` with a
-    leading axis of size ``num_decoders``.
+    ``__call__(x [n, B, L, d], memory [B, N, d], valid [n, L] bool) -> [n, B, L, d]``: decoder ``i`` reads
+    ``x[i]`` (padded to ``L``), equal to separate decoders on the unpadded sequences. Parameters sit
+    under ``decoders/decoder`` with a leading axis of size ``num_decoders``.
     """
 
     num_decoders: int
@@ -267,11 +238,8 @@ class ParallelDecoders(nn.Module):
 
 
 class CrossAttentionBlock(nn.Module):
-    """``LayerNorm(q + dropout(CrossAttn(q, memory)))``: queries ``[B, n, d]`` read ``memory [B, N, d]``.
-
-    ``residual=False``: ``LayerNorm(dropout(CrossAttn(q, memory)))``, so the output holds only what
-    was read from ``memory`` and the queries act through the attention weights alone.
-    """
+    """``LayerNorm(q + dropout(CrossAttn(q, memory)))``: queries ``[B, n, d]`` read ``memory [B, N, d]``
+    (``residual=False``: without the ``q +``)."""
 
     d_model: int
     num_heads: int

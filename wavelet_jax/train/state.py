@@ -26,11 +26,9 @@ __all__ = ["TrainState", "adamw_from_config", "make_optimizer", "create_train_st
 class TrainState:
     """Everything a run needs to continue bit-identically (checkpointed as one pytree).
 
-    ``rng`` is a raw uint32[2] key: the dropout key of step t is ``fold_in(rng, t)``, so a resumed
-    run draws exactly the keys an uninterrupted one would. ``consts`` holds frozen collections and
-    the WPA reference theta_bg^(0). ``best_*`` track the best validation loss and its parameters.
-    ``params`` and ``best_params`` are ``FlatParams`` (one float32 vector; ``.tree()`` gives the
-    tree); the optimiser's state is over that vector.
+    The dropout key of step t is ``fold_in(rng, t)``; ``consts`` holds frozen collections and the WPA
+    reference theta_bg^(0); ``params`` / ``best_params`` are ``FlatParams`` (the optimiser's state is
+    over the vector); ``best_*`` track the best validation loss.
     """
 
     step: jax.Array  # int32 []
@@ -69,13 +67,9 @@ def _in_segments(n: int, segments) -> jax.Array:
 
 
 def make_optimizer(config: ml_collections.ConfigDict, trainable, params) -> optax.GradientTransformation:
-    """AdamW (``adamw_from_config``) on the flat parameter vector of ``params`` (arrays or
-    ``jax.ShapeDtypeStruct``: only the layout is used).
-
-    Leaves marked False in ``trainable`` (frozen BatchNorm, attention key biases) get exactly zero
-    updates, and their gradients neither enter the clipping norm nor change the moments of the
-    others: their gradient entries are zeroed before AdamW and their updates after it (its weight
-    decay would move them)."""
+    """AdamW (``adamw_from_config``) on the flat vector of ``params`` (arrays or shapes: only the
+    layout is used). Leaves marked False in ``trainable`` get exactly zero updates: their gradient
+    entries are zeroed before AdamW (no effect on the clip norm or moments), their updates after."""
     tx = adamw_from_config(config)
     layout = FlatLayout.of(params)
     frozen = layout.segments(trainable)
@@ -91,12 +85,8 @@ def make_optimizer(config: ml_collections.ConfigDict, trainable, params) -> opta
 
 
 def create_train_state(pdef: PolicyDef, tx: optax.GradientTransformation, seed, example_batch, variables=None) -> TrainState:
-    """A fresh state of one seed (an int, or a traced int32 scalar under jit).
-
-    Parameters are initialised from an ``rbg`` key; the dropout root key is a threefry key, whose
-    draws are the same whether or not the step is vmapped over seeds. ``variables`` (e.g. with
-    ImageNet weights) replaces the random initialisation. ``tx``: ``make_optimizer``'s.
-    """
+    """A fresh state of one seed (an int, or a traced int32 scalar under jit): parameters from an ``rbg``
+    key (or ``variables``), the dropout root a threefry key (the same draws vmapped or not)."""
     if variables is None:
         variables = pdef.init(jax.random.key(seed, impl="rbg"), example_batch)
     params = FlatParams.of(variables["params"])
@@ -142,10 +132,8 @@ def make_train_step(pdef: PolicyDef, tx: optax.GradientTransformation, stats: No
 
 def with_metrics_ring(step: Callable, size: int) -> Callable:
     """``step(state, *args) -> (state, metrics)`` as ``(state, ring, *args) -> (state, ring)``: the
-    metrics of the step that makes ``state.step`` equal n go to row ``(n - 1) % size`` of ``ring``
-    (``metrics_ring``'s arrays). Jitted with both arguments donated, every output of a step lives in
-    an input's buffer, so XLA's GPU runtime replays the step's CUDA graphs as recorded; a fresh
-    output buffer per call makes it update them, which waits for the call before."""
+    metrics of the step reaching ``state.step`` n go to row ``(n - 1) % size`` of ``ring``. Donated,
+    every output reuses an input buffer, so XLA's GPU runtime replays the CUDA graphs unchanged."""
 
     def ringed(state, ring, *args):
         state, metrics = step(state, *args)
