@@ -499,10 +499,10 @@ class ScriptedPolicy:
         self.num_steps = int(num_steps or env.episode_length)
         self.control_dt = float(env.control_dt)
 
-    def plan_with_errors(self, state) -> tuple[jax.Array, jax.Array]:
-        """Actions [T, 14] and IK errors [T, 2, 6] for one reset state."""
-        scheds = self.planner(self.env.object_poses(state.data))  # (left, right)
-        start_qpos = state.data.qpos[jnp.asarray(self.env.ids.arm_qpos)]  # [2, 6]
+    def plan_from_objects(self, objects: jax.Array, start_qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Actions [T, 14] and IK errors [T, 2, 6] from object poses [n_obj, 7] and the arms' start
+        joints [2, 6]."""
+        scheds = self.planner(objects)  # (left, right)
         times = (jnp.arange(self.num_steps, dtype=jnp.float32) + 1.0) * self.control_dt
 
         def step(q, t):
@@ -521,6 +521,10 @@ class ScriptedPolicy:
     def plan(self, state) -> jax.Array:
         """Actions f32 [T, 14] for one reset state (vmap over a batch)."""
         return self.plan_with_errors(state)[0]
+
+    def plan_with_errors(self, state) -> tuple[jax.Array, jax.Array]:
+        q0 = state.data.qpos[jnp.asarray(self.env.ids.arm_qpos)]  # [2, 6]
+        return self.plan_from_objects(self.env.object_poses(state.data), q0)
 
 
 class ScriptedController:
