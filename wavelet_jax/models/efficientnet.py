@@ -84,10 +84,8 @@ class SqueezeExcitation(nn.Module):
 
 
 class MBConv(nn.Module):
-    """Inverted-residual block with squeeze-excitation (torchvision's MBConv).
-
-    ``[B, H, W, in_channels] -> [B, ceil(H/stride), ceil(W/stride), out_channels]``.
-    """
+    """Inverted-residual block with squeeze-excitation (torchvision's MBConv):
+    ``[B, H, W, in_channels] -> [B, ceil(H/stride), ceil(W/stride), out_channels]``."""
 
     in_channels: int
     out_channels: int
@@ -123,16 +121,10 @@ class MBConv(nn.Module):
 class EfficientNetB0(nn.Module):
     """EfficientNet-B0 features + global average pool: normalised ``[B, H, W, 3]`` -> ``[B, F]``.
 
-    ``F = efficientnet_b0_features(width_mult)`` (1280 at ``width_mult=1``). With ``pool=False`` the
-    head's feature map ``[B, ceil(H/32), ceil(W/32), F]`` is returned instead.
-
-    Attributes:
-      width_mult, depth_mult: torchvision's scaling of channels and block counts.
-      norm: ``"group"`` (default) or ``"frozen_bn"``; see ``wavelet_jax.models.common``.
-      dtype: compute dtype (parameters are float32). The output has this dtype.
-      stochastic_depth_prob: torchvision's maximum drop probability (0.2 for its B0 training); 0 = off.
-      dropout_rate: dropout on the pooled features; 0 = off.
-      pool: return pooled ``[B, F]`` (True) or the feature map.
+    ``F = efficientnet_b0_features(width_mult)``; ``pool=False`` returns the head's map
+    ``[B, ceil(H/32), ceil(W/32), F]``. ``norm``: see ``wavelet_jax.models.common``; ``dtype``: compute
+    and output dtype (parameters float32); ``stochastic_depth_prob`` (torchvision's maximum, 0.2 in
+    its training) and ``dropout_rate`` (pooled features): 0 = off.
     """
 
     width_mult: float = 1.0

@@ -16,15 +16,8 @@ import jax
 import jax.numpy as jnp
 
 from wavelet_jax.models import trunk_ops
-from wavelet_jax.models.common import (
-    check_image_input,
-    check_norm,
-    conv_init,
-    make_conv,
-    make_norm,
-    normalize_imagenet,
-    space_to_depth_conv7x7s2,
-)
+from wavelet_jax.models.common import (check_image_input, check_norm, conv_init, make_conv, make_norm,
+                                       normalize_imagenet, space_to_depth_conv7x7s2)
 
 __all__ = ["BasicBlock", "ResNet18", "SpaceToDepthStem", "camera_features", "camera_trunks", "normalize_imagenet",
            "resnet18_output_shape"]
@@ -39,10 +32,8 @@ def resnet18_output_shape(height: int, width: int, channels: int = 64) -> tuple[
 
 
 class BasicBlock(nn.Module):
-    """torchvision's BasicBlock: two 3x3 convs with norms, identity or 1x1 conv shortcut.
-
-    ``[B, H, W, C_in] -> [B, ceil(H/stride), ceil(W/stride), features]``.
-    """
+    """torchvision's BasicBlock: two 3x3 convs with norms, identity or 1x1 conv shortcut:
+    ``[B, H, W, C_in] -> [B, ceil(H/stride), ceil(W/stride), features]``."""
 
     features: int
     stride: int = 1
@@ -79,18 +70,9 @@ class SpaceToDepthStem(nn.Module):
 class ResNet18(nn.Module):
     """ResNet18 trunk: normalised images ``[B, H, W, 3]`` -> ``[B, ceil(H/32), ceil(W/32), 8 * width]``.
 
-    Attributes:
-      width: channels of conv1/layer1 (64 in torchvision); layers 2-4 have 2x, 4x, 8x. Shrink it
-        (e.g. 8) for tiny test presets.
-      norm: ``"group"`` (GroupNorm, default) or ``"frozen_bn"`` (BatchNorm on running statistics,
-        for imported ImageNet weights); see ``wavelet_jax.models.common``.
-      dtype: compute dtype (parameters are float32 regardless). The output has this dtype.
-
-    conv1 runs as ``common.space_to_depth_conv7x7s2`` (2x2 pixel blocks as channels, a 4x4 stride-1
-    convolution), the max-pool as ``trunk_ops.max_pool_3x3s2``.
-
-    The input must already be normalised float (``normalize_imagenet``); uint8 input is rejected
-    so a forgotten normalisation cannot pass silently.
+    ``width``: channels of conv1/layer1 (torchvision: 64); ``norm``: see ``wavelet_jax.models.common``;
+    ``dtype``: compute and output dtype (parameters float32). uint8 input is rejected, so a forgotten
+    ``normalize_imagenet`` cannot pass silently.
     """
 
     width: int = 64

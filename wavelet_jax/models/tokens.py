@@ -24,11 +24,8 @@ __all__ = ["AuxiliaryMap", "VisualTokenizer", "TokenCondenser", "WorldPriorMemor
 
 
 class AuxiliaryMap(nn.Module):
-    """Auxiliary maps of all cameras ``[B, C, h, w, pos_dim + cam_dim + qpos_dim]``.
-
-    ``__call__(qpos [B, D_q], grid=(h, w))``: fixed 2-D sine encoding of the grid position, the
-    learned embedding of camera ``c`` and a Dense embedding of qpos, each broadcast over the grid.
-    """
+    """``(qpos [B, D_q], grid=(h, w)) -> [B, C, h, w, pos_dim + cam_dim + qpos_dim]``: 2-D sine grid
+    positions, a learned embedding per camera and a Dense qpos embedding, broadcast over the grid."""
 
     num_cameras: int
     pos_dim: int = 128
@@ -55,10 +52,8 @@ class AuxiliaryMap(nn.Module):
 
 
 class TokenCondenser(nn.Module):
-    """``[B, N, F] -> [B, L, F]``: tokens as channels of a kernel-``k`` 1-D conv along the feature axis.
-
-    Replicate padding keeps the feature length ``F``.
-    """
+    """``[B, N, F] -> [B, L, F]``: tokens as channels of a kernel-``k`` 1-D conv along the feature axis
+    (replicate padding keeps ``F``)."""
 
     num_tokens: int
     kernel: int = 3
@@ -104,14 +99,10 @@ class VisualTokenizer(nn.Module):
 
 
 class WorldPriorMemory(nn.Module):
-    """World Prior Memory: background images -> ``K`` memory tokens ``[B, K, d]``.
+    """World Prior Memory: normalised backgrounds ``[B, C, H, W, 3]`` -> ``K`` tokens ``[B, K, d]``.
 
-    ``m^(c) = E_bg(B^(c))`` with one background encoder (EfficientNet-B0) shared by all views;
-    ``m_wp = W_f [m^(1) || ... || m^(C)] + b_f``; ``M_wp = reshape(W_m m_wp + b_m)``.
-
-    ``background_encoder`` is passed in unbound (the caller configures it); its parameters live
-    under ``background_encoder`` inside this module. ``__call__(backgrounds [B, C, H, W, 3])`` takes
-    ImageNet-normalised float images.
+    ``m_wp = W_f [E_bg(B^(1)) || ... || E_bg(B^(C))] + b_f``; ``M_wp = reshape(W_m m_wp + b_m)``, with
+    the unbound ``background_encoder`` shared by all views (parameters under its name here).
     """
 
     background_encoder: nn.Module
