@@ -1,17 +1,10 @@
 """Wavelet Policy (Linen): visual tokens + World Prior Memory -> shared encoder -> horizon queries
 -> wavelet subbands -> SE2MD decoders -> inverse transform -> action chunk.
 
-Data flow for one control step (paper, Method; shapes at 480x640, one camera, defaults):
-
-  images uint8 [B, C, 480, 640, 3] -> ImageNet normalisation -> ResNet18 trunk per camera
-      -> [B, C, 15, 20, 512] ++ auxiliary map [.., 216] -> 1x1 conv -> 512 -> 300 tokens
-      -> condense to L = 39 -> d_v = 64 -> views concatenated [B, 39, 64 C] -> Dense -> X_t [B, 39, d]
-  backgrounds [B, C, 480, 640, 3] -> EfficientNet-B0 -> W_f -> W_m -> M_wp [B, K, d]   (once per rollout)
-  H_t = Enc([M_wp; X_t] + P_enc)                                    [B, K + 39, d]
-  Z   = CrossAttn(Q, H_t), Q learned                                 [B, H, d]
-  [U_3, V_3, V_2, V_1] = Haar(Z) along the horizon                  [B, 5|5|10|20, d]
-  R_hat = Pi_R(Dec_R(R + P_R, H_t)) per subband (SE2MD)
-  U_hat^(0) = inverse Haar(R_hat), actions = g_a(U_hat^(0))           [B, H, D]
+  images [B, C, H, W, 3] -> trunk + auxiliary map -> condensed tokens -> X_t [B, L, d]
+  backgrounds -> EfficientNet-B0 -> M_wp [B, K, d]                  (once per rollout)
+  H_t = Enc([M_wp; X_t] + P_enc); Z = CrossAttn(Q, H_t)             [B, H, d]
+  subbands of Z along the horizon -> per-subband decoders -> inverse transform -> actions [B, H, D]
 
 Entry points: ``encode_world`` (backgrounds -> memory) and ``act`` (images, qpos, memory ->
 actions; never touches the background encoder), and ``__call__`` for training (both).
@@ -42,8 +35,7 @@ from wavelet_jax.models.transformer import (
 )
 from wavelet_jax.models.weights import graft_variables
 
-__all__ = ["PolicyConfig", "WaveletPolicy", "encode_world", "act", "backbone_paths", "with_pretrained_backbones"]
-
+__all__ = ["PolicyConfig", "WaveletPolicy", "backbone_paths", "with_pretrained_backbones"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,10 +183,7 @@ class WaveletPolicy(nn.Module):
     # World Prior Memory (once per rollout)
 
     def encode_world(self, backgrounds: jax.Array, train: bool = False) -> jax.Array:
-        """Background images ``[B, C, H, W, 3]`` -> memory tokens ``M_wp [B, K, d]``.
-
-        Without WPM (``use_wpm=False``) returns an empty ``[B, 0, d]`` memory.
-        """
+        """Background images ``[B, C, H, W, 3]`` -> memory tokens ``M_wp [B, K, d]`` (``[B, 0, d]`` without WPM)."""
         cfg = self.cfg
         cfg.check_images(backgrounds, "backgrounds")
         b = backgrounds.shape[0]
@@ -292,10 +281,8 @@ class WaveletPolicy(nn.Module):
                  train: bool = False, background_index: jax.Array | None = None) -> jax.Array:
         """Training / full forward: ``encode_world`` then ``act`` -> actions ``[B, H, D]``.
 
-        ``backgrounds`` may be None only without WPM. With ``background_index`` (int ``[B]``),
-        ``backgrounds`` holds U distinct images ``[U, C, H, W, 3]`` and sample b uses image
-        ``background_index[b]``: each is encoded once, and the gradient is the same as with the
-        images repeated per sample.
+        ``backgrounds`` may be None only without WPM. With ``background_index`` (int ``[B]``) it holds
+        U distinct images ``[U, C, H, W, 3]``, sample b using ``background_index[b]`` (encoded once each).
         """
         if backgrounds is None:
             if self.cfg.use_wpm:
@@ -308,33 +295,17 @@ class WaveletPolicy(nn.Module):
         return self.act(images, qpos, memory, train=train)
 
 
-def encode_world(model: WaveletPolicy, variables, backgrounds: jax.Array) -> jax.Array:
-    """Functional form of ``model.encode_world`` (inference): -> memory ``[B, K, d]``."""
-    return model.apply(variables, backgrounds, method="encode_world")
-
-
-def act(model: WaveletPolicy, variables, images: jax.Array, qpos: jax.Array, memory: jax.Array | None) -> jax.Array:
-    """Functional form of ``model.act`` (inference): -> actions ``[B, H, D]``."""
-    return model.apply(variables, images, qpos, memory, method="act")
-
-
 def backbone_paths(cfg) -> dict[str, tuple[tuple[str, ...], ...]]:
-    """Where the CNNs sit in a model's variable collections (``params`` / ``batch_stats``; a
-    ``PolicyConfig``, or an ``ACTConfig``, which has no background encoder).
-
-    ``{"resnet18": (("backbones_0",), ...) or (("backbone",),), "efficientnet_b0":
-    (("world_memory", "background_encoder"),) or ()}``.
-    """
+    """Module paths of the CNNs in a ``PolicyConfig``'s or ``ACTConfig``'s variable collections:
+    ``{"resnet18": (("backbones_0",), ...) or (("backbone",),), "efficientnet_b0": (...) or ()}``."""
     resnets = (("backbone",),) if cfg.shared_backbone else tuple((f"backbones_{i}",) for i in range(cfg.num_cameras))
     effnets = (("world_memory", "background_encoder"),) if getattr(cfg, "use_wpm", False) else ()
     return {"resnet18": resnets, "efficientnet_b0": effnets}
 
 
 def with_pretrained_backbones(variables: Mapping[str, Any], cfg, resnet18=None, efficientnet_b0=None) -> dict:
-    """Copy separately loaded CNN variables (e.g. ``weights.load_variables(...)``, ImageNet) into the
-    policy's variables: ``resnet18`` into every camera's trunk, ``efficientnet_b0`` into the
-    background encoder (``weights.graft_variables``: a structure or shape mismatch is a ValueError
-    naming the path)."""
+    """``variables`` with ``resnet18`` grafted into every camera's trunk and ``efficientnet_b0`` into the
+    background encoder (``weights.graft_variables``: a mismatch is a ValueError naming the path)."""
     out = dict(variables)
     for arch, src in (("resnet18", resnet18), ("efficientnet_b0", efficientnet_b0)):
         if src is None:

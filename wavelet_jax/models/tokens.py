@@ -1,17 +1,10 @@
 """Visual tokens (per camera) and World Prior Memory tokens.
 
-Per camera (paper, "Multi-view Visual Feature Extraction"): the trunk's ``[h, w, C]`` map is
-concatenated with a 216-channel auxiliary map, projected 1x1 to 512, flattened to ``h*w`` tokens,
-condensed to ``L`` tokens and projected to ``d_v``.
-
-Auxiliary map split (the paper gives only the total of 216): 128 channels of fixed 2-D sine
-positional encoding, 32 channels of a learned camera-view embedding and 56 channels of a robot-state
-(qpos) embedding, the last two broadcast over the grid.
-
-Token condensation (``h*w`` -> ``L``): as in the authors' public release, the ``h*w`` tokens act as
-the input CHANNELS of a 1-D convolution with ``L`` output channels that slides (kernel 3, replicate
-padding) along the feature axis; it is a learned token mixing whose weights are shared across
-feature positions, with only ``L * h*w * 3`` parameters.
+Per camera: the trunk's ``[h, w, C]`` map ++ a 216-channel auxiliary map (128 fixed 2-D sine
+positions, 32 learned camera-view and 56 qpos embedding channels, the paper giving only the total)
+-> 1x1 to 512 -> ``h*w`` tokens -> condensed to ``L`` -> ``d_v``. Condensation, as in the authors'
+release: the ``h*w`` tokens are the input channels of a 1-D convolution (``L`` outputs, kernel 3,
+replicate padding) sliding along the feature axis.
 """
 
 from __future__ import annotations
@@ -31,11 +24,8 @@ __all__ = ["AuxiliaryMap", "VisualTokenizer", "TokenCondenser", "WorldPriorMemor
 
 
 class AuxiliaryMap(nn.Module):
-    """Auxiliary maps of all cameras ``[B, C, h, w, pos_dim + cam_dim + qpos_dim]``.
-
-    ``__call__(qpos [B, D_q], grid=(h, w))``: fixed 2-D sine encoding of the grid position, the
-    learned embedding of camera ``c`` and a Dense embedding of qpos, each broadcast over the grid.
-    """
+    """``(qpos [B, D_q], grid=(h, w)) -> [B, C, h, w, pos_dim + cam_dim + qpos_dim]``: 2-D sine grid
+    positions, a learned embedding per camera and a Dense qpos embedding, broadcast over the grid."""
 
     num_cameras: int
     pos_dim: int = 128
@@ -62,10 +52,8 @@ class AuxiliaryMap(nn.Module):
 
 
 class TokenCondenser(nn.Module):
-    """``[B, N, F] -> [B, L, F]``: tokens as channels of a kernel-``k`` 1-D conv along the feature axis.
-
-    Replicate padding keeps the feature length ``F``.
-    """
+    """``[B, N, F] -> [B, L, F]``: tokens as channels of a kernel-``k`` 1-D conv along the feature axis
+    (replicate padding keeps ``F``)."""
 
     num_tokens: int
     kernel: int = 3
@@ -111,14 +99,10 @@ class VisualTokenizer(nn.Module):
 
 
 class WorldPriorMemory(nn.Module):
-    """World Prior Memory: background images -> ``K`` memory tokens ``[B, K, d]``.
+    """World Prior Memory: normalised backgrounds ``[B, C, H, W, 3]`` -> ``K`` tokens ``[B, K, d]``.
 
-    ``m^(c) = E_bg(B^(c))`` with one background encoder (EfficientNet-B0) shared by all views;
-    ``m_wp = W_f [m^(1) || ... || m^(C)] + b_f``; ``M_wp = reshape(W_m m_wp + b_m)``.
-
-    ``background_encoder`` is passed in unbound (the caller configures it); its parameters live
-    under ``background_encoder`` inside this module. ``__call__(backgrounds [B, C, H, W, 3])`` takes
-    ImageNet-normalised float images.
+    ``m_wp = W_f [E_bg(B^(1)) || ... || E_bg(B^(C))] + b_f``; ``M_wp = reshape(W_m m_wp + b_m)``, with
+    the unbound ``background_encoder`` shared by all views (parameters under its name here).
     """
 
     background_encoder: nn.Module
