@@ -166,7 +166,7 @@ def test_lerobot_datasets_train_from_the_cli(tmp_path):
         assert "done: 4 steps" in r.stdout
         assert sorted(p for p in root.rglob("*")) == before  # the LeRobot directory is only read
         (copy,) = (tmp_path / "data").glob(f"lerobot_{name}_*")
-        assert len(ep.validate_dataset(copy, ["top"], SIZE)) == len(LENGTHS)
+        assert len(ep.validate_dataset(copy, ["top"])) == len(LENGTHS)
         summary = json.loads((tmp_path / f"run_{name}" / "summary.json").read_text())
         assert summary["steps"] == 4 and all(np.isfinite(summary["best_val_l1"]))
 
@@ -216,7 +216,7 @@ def test_training_copy_is_made_once_and_follows_the_dataset(tmp_path):
     assert lerobot.episode_dir(tmp_path / "ours", data) == tmp_path / "ours"  # not LeRobot: used as it is
     copy = lerobot.episode_dir(root, data)
     assert copy.parent == data and copy.name.startswith("lerobot_ds_")
-    infos = ep.validate_dataset(copy, ["top"], SIZE)
+    infos = ep.validate_dataset(copy, ["top"])
     assert [i.length for i in infos] == list(LENGTHS) and not any(i.has_background for i in infos)
     e1 = ep.read_episode(infos[1].path)
     np.testing.assert_array_equal(e1.action, episode(1, LENGTHS[1])[1])
