@@ -35,6 +35,7 @@ from bench.common import machine, seed_stacked_train_setup, time_fn, timing_turn
 from bench.profile_trace import format_summary, profile_calls
 from wavelet_jax.cli import hw_type
 
+T_PROCESS = time.perf_counter()  # near the process's start: the loop's start_to_first_step_s counts from here
 RING = 10  # rows of the step's metrics ring (train.py's has config.log_every)
 
 
@@ -72,6 +73,85 @@ def conv_counts(lowered) -> dict:
     return {"convolutions": len(sigs), "distinct_convolutions": len(set(sigs))}
 
 
+def loop_config(args, cams, workdir):
+    """train.py's config of the task for the loop (``--tiny``/``--variant`` as for the step rows)
+    at the benchmark's image size, cameras, batch and seed dtype, data sampled on the device."""
+    from configs import common
+
+    c = common.get_config(args.task, ",".join(v for v in ("smoke" if args.tiny else "", args.variant) if v))
+    c.image_size, c.cameras, c.batch_size, c.model.dtype = tuple(args.image), cams, args.batch, args.seed_dtype
+    c.num_seeds, c.num_steps, c.data.loader = args.loop_seeds, args.loop_steps, "device"
+    c.data.episodes = args.loop_episodes
+    c.data.record_batch = min(int(c.data.record_batch), args.loop_episodes)
+    c.data.dir = str(args.loop_data or workdir / "data")
+    c.log_every = max(1, min(int(c.log_every), args.loop_steps // 10))  # rows enough to leave out the first
+    c.val_every = c.val_every if args.loop_val_every is None else args.loop_val_every
+    c.checkpoint_every = c.checkpoint_every if args.loop_checkpoint_every is None else args.loop_checkpoint_every
+    return c
+
+
+def measure_loop(args, cams) -> dict:
+    """Records the dataset the loop lacks, then runs ``train_and_evaluate`` on it in a temporary
+    workdir; the rates and times come from the run's summary.json and metrics.jsonl."""
+    import json
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import jax
+
+    from train import record_missing
+    from wavelet_jax.train import train_and_evaluate
+
+    tmp = Path(tempfile.mkdtemp(prefix="train_loop_"))
+    try:
+        config = loop_config(args, cams, tmp)
+        t_record = time.perf_counter()
+        record_missing(config)  # train.py's recording: nothing where --loop-data holds the episodes
+        t_call = time.perf_counter()
+        first = []
+        s = train_and_evaluate(config, tmp / "run", on_first_step=lambda _: first.append(time.perf_counter()))
+        rows = [json.loads(line) for line in (tmp / "run" / "metrics.jsonl").read_text().splitlines()]
+    finally:
+        if args.keep:
+            print(f"kept the loop's workdir {tmp}")
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+    t = s["timing_s"]
+    steps, per_step = s["steps"], args.batch * args.loop_seeds
+    val_steps = {r["step"] for r in rows if r["split"] == "val"}
+    every = int(config.checkpoint_every)
+    ckpt_steps = {steps} | (set(range(every, steps + 1, every)) if every > 0 else set())
+    train = [r for r in rows if r["split"] == "train"]
+    # Rows after the first (its interval holds the compile), and none whose interval holds a
+    # validation or a checkpoint save: the steps alone.
+    clean = [(r["step"] - p["step"], r["steps_per_sec"]) for p, r in zip(train, train[1:])
+             if p["step"] not in val_steps | ckpt_steps]
+    sps = sum(n for n, _ in clean) / sum(n / v for n, v in clean) if clean else None
+    after_first = t["loop_s"] - t["first_step_s"]
+    loop_sps = (steps - 1) / after_first if steps > 1 else None
+    return {"task": args.task, "steps": steps, "seeds": args.loop_seeds, "dtype": args.seed_dtype,
+           "episodes": args.loop_episodes, "record_s": t_call - t_record,
+           "start_to_first_step_s": first[0] - T_PROCESS - (t_call - t_record), "call_to_first_step_s": first[0] - t_call,
+           "first_step_s": t["first_step_s"], "steps_per_s": sps, "samples_per_s": sps and sps * per_step,
+           "loop_steps_per_s": loop_sps, "loop_samples_per_s": loop_sps and loop_sps * per_step,
+           "validations": len(val_steps), "validation_s": t.get("validation_s", 0.0),
+           "first_validation_s": t.get("first_validation_s"), "checkpoints": len(ckpt_steps),
+           "checkpoint_and_other_s": after_first - t.get("validation_s", 0.0) - (steps - 1) / sps if sps else None,
+           "compilation_cache_dir": jax.config.jax_compilation_cache_dir, "timing_s": t}
+
+
+def loop_line(r: dict) -> str:
+    """The loop's one-line summary."""
+    rate = lambda v: f"{v:.1f}" if v else "-"  # noqa: E731
+    other = r["checkpoint_and_other_s"]
+    return (f"{'loop ' + r['task']:>22} {r['steps']} steps: start to first step {r['start_to_first_step_s']:.1f} s "
+            f"(first step {r['first_step_s']:.1f} s), {rate(r['steps_per_s'])} steps/s {rate(r['samples_per_s'])} "
+            f"samples/s; with validation and checkpoints {rate(r['loop_steps_per_s'])} steps/s; validation "
+            f"{r['validation_s']:.1f} s ({r['validations']}), checkpoints and other "
+            f"{'-' if other is None else f'{other:.1f}'} s ({r['checkpoints']})")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--image", type=hw_type(), default="480x640", help="HxW of the camera image")
@@ -79,7 +159,7 @@ def main(argv=None) -> int:
     p.add_argument("--cameras", default="top", help="comma list of the cameras the policy sees")
     p.add_argument("--dtypes", default="float32,bfloat16",
                    help="compute dtypes of the one-seed samples/s rows ('' for none: the seed rows only)")
-    p.add_argument("--seeds", default="1,4,10", help="seed counts S for the vmapped-seed timing")
+    p.add_argument("--seeds", default="1,4,10", help="seed counts S for the vmapped-seed timing ('' for none)")
     p.add_argument("--seed-dtype", default="bfloat16", help="compute dtype of the seed timing")
     p.add_argument("--backgrounds", type=int, default=0,
                    help="distinct background images per batch: 0 = one per sample; 1 = a simulated task's "
@@ -88,6 +168,7 @@ def main(argv=None) -> int:
     p.add_argument("--pipeline", type=int, default=10, metavar="K",
                    help="steps dispatched back to back per pipelined timing, waited for once (0: no pipelined timing)")
     p.add_argument("--pipeline-repeats", type=int, default=5, help="pipelined timings of K steps per row (median taken)")
+    p.add_argument("--task", default="insertion", help="the task of the config (configs/<task>.py)")
     p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
     p.add_argument("--variant", default="",
                    help="config variants / key=value pairs as after configs/insertion.py: (e.g. 'act' or "
@@ -107,8 +188,26 @@ def main(argv=None) -> int:
     p.add_argument("--timing-lock", metavar="FILE",
                    help="time while holding an exclusive lock on FILE, so processes sharing the accelerator "
                         "time one at a time (bench.common.timing_turn)")
+    p.add_argument("--loop", action="store_true",
+                   help="first, train.py's whole loop on a recorded dataset (validation, checkpoints, data path)")
+    p.add_argument("--loop-steps", type=int, default=2000)
+    p.add_argument("--loop-episodes", type=int, default=20, help="scripted demonstrations the loop trains on")
+    p.add_argument("--loop-seeds", type=int, default=1, help="seeds of the loop's run (in --seed-dtype)")
+    p.add_argument("--loop-data", help="the loop's dataset, recorded there if short of episodes (default: temporary)")
+    p.add_argument("--loop-val-every", type=int, help="the loop's validation period (default: the config's)")
+    p.add_argument("--loop-checkpoint-every", type=int, help="the loop's checkpoint period (default: the config's)")
+    p.add_argument("--keep", action="store_true", help="keep the loop's temporary workdir (and dataset)")
     p.add_argument("--out", default="bench/results/train_throughput.json")
     args = p.parse_args(argv)
+    from envs import TASKS
+
+    if args.task not in TASKS:
+        p.error(f"--task must be one of {', '.join(TASKS)}, got {args.task!r}")
+    if args.loop and args.count_only:
+        p.error("--loop trains and times; --count-only compiles nothing: give one of them")
+    if args.loop and (args.loop_steps < 1 or args.loop_episodes < 2 or args.loop_seeds < 1):
+        p.error(f"--loop-steps and --loop-seeds must be >= 1 and --loop-episodes >= 2 (a validation split), got "
+                f"{args.loop_steps}, {args.loop_seeds} and {args.loop_episodes}")
     if args.profile_top < 1 or args.profile_scope_depth < 1:
         p.error(f"--profile-top and --profile-scope-depth must be positive, got {args.profile_top} and {args.profile_scope_depth}")
     if args.profile < 0:
@@ -132,7 +231,7 @@ def main(argv=None) -> int:
     cams = tuple(args.cameras.split(","))
 
     def setup(dtype: str, num_seeds: int):
-        config = common.get_config("insertion", ",".join(v for v in ("smoke" if args.tiny else "", args.variant) if v))
+        config = common.get_config(args.task, ",".join(v for v in ("smoke" if args.tiny else "", args.variant) if v))
         config.image_size = (h, w)
         config.cameras = cams
         config.model.dtype = dtype
@@ -219,11 +318,14 @@ def main(argv=None) -> int:
             tqdm.write("pipelined " + format_summary(pipelined_profile))
         return row
 
-    result = {"machine": machine(), "image": [h, w], "batch": args.batch, "cameras": list(cams),
+    result = {"machine": machine(), "task": args.task, "image": [h, w], "batch": args.batch, "cameras": list(cams),
               "tiny_model": args.tiny, "variant": args.variant, "compile_options": compile_options(),
               "timing_lock": args.timing_lock, "backgrounds": args.backgrounds, "count_only": args.count_only,
               "dtypes": {}, "seeds": {}}
-    jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",")]
+    if args.loop:  # first: its first step compiles as a fresh train.py's does
+        result["loop"] = measure_loop(args, cams)
+        write_result(args.out, result)
+    jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",") if s]
     done = {}
     for kind, dtype, s in tqdm(jobs, desc="train throughput"):
         if (dtype, s) not in done:  # one seed in the seed dtype is also that dtype's row: measured once
@@ -250,6 +352,8 @@ def main(argv=None) -> int:
         pl = r.get("pipelined")
         pipe = f"  pipelined {1e3 * pl['s_per_step']:.2f} ms/step, {pl['samples_per_s']:.1f} samples/s" if pl else ""
         print(f"{s + ' seeds ' + args.seed_dtype:>22} {1e3 * r['median_s']:9.2f} {r['samples_per_s']:10.1f}  {cost}{pipe}")
+    if "loop" in result:
+        print(loop_line(result["loop"]))
     write_result(args.out, result)
     return 0
 
