@@ -3,6 +3,7 @@
   python -m bench.train_throughput [--image 480x640] [--batch 32] [--dtypes float32,bfloat16]
       [--seeds 1,4,10] [--backgrounds 0|U] [--repeats 20] [--variant cpu] [--count-only]
       [--profile N [--profile-dir DIR]] [--timing-lock FILE] [--out bench/results/train_throughput.json]
+      [--loop [--loop-steps 2000] [--loop-episodes 20] [--loop-data DIR] [--keep]] [--task insertion]
 
 The step is train.py's (configs/insertion.py, compiled with ``wavelet_jax.models.compile_options()``)
 with the batch in device memory (as with ``config.data.loader = "device"``), so this measures the
@@ -22,6 +23,15 @@ a training run sees. XLA's GPU runtime launches a step's kernels and graphs befo
 returns, so the time until a call returns is the host's share of a step: ``call_return_s`` (median,
 one step at a time, the device idle before it) and ``pipelined.dispatch_s_per_step`` (until the
 K-th pipelined call returned, per step; about ``pipelined.s_per_step`` where the host sets the pace).
+
+``--loop`` first runs train.py's whole loop (``train_and_evaluate`` in a temporary workdir, the
+data sampled on the device, validation and checkpoints at the config's periods) for ``--loop-steps``
+steps on ``--loop-episodes`` scripted demonstrations, recorded as train.py records them unless
+``--loop-data`` holds them. Its row ``loop`` takes its times from the run's summary.json and rates
+from metrics.jsonl: ``start_to_first_step_s`` (from this process's start to the first step's end,
+the recording left out), the first step (compile included), ``steps_per_s`` (the metrics rows after
+the first, none holding a validation or checkpoint) and ``loop_steps_per_s`` (every step after the
+first, validation and checkpoints included), and the time of validation and of checkpoints and other.
 """
 
 from __future__ import annotations
@@ -171,7 +181,7 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="insertion", help="the task of the config (configs/<task>.py)")
     p.add_argument("--tiny", action="store_true", help="tiny model (quick check on a CPU)")
     p.add_argument("--variant", default="",
-                   help="config variants / key=value pairs as after configs/insertion.py: (e.g. 'act' or "
+                   help="config variants / key=value pairs as after configs/<task>.py: (e.g. 'act' or "
                         "'model.norm=frozen_bn'); --image and --batch still apply")
     p.add_argument("--count-only", action="store_true",
                    help="only count the step's floating-point operations (XLA's estimate of the lowered "
