@@ -5,10 +5,11 @@
       [--profile N [--profile-dir DIR]] [--timing-lock FILE] [--out bench/results/train_throughput.json]
       [--loop [--loop-steps 2000] [--loop-episodes 20] [--loop-data DIR] [--keep]] [--task insertion]
 
-The step is train.py's (configs/insertion.py, compiled with ``wavelet_jax.models.compile_options()``)
-with the batch in device memory (as with ``config.data.loader = "device"``), so this measures the
-model and the optimizer, not the input pipeline. Reports, per compute dtype, samples/s at one seed
-and, per seed count S, the wall time of one vmapped step of S seeds and its ratio to one seed.
+The step is train.py's (configs/<task>.py, insertion by default, compiled with
+``wavelet_jax.models.compile_options()``) with the batch in device memory (as with
+``config.data.loader = "device"``), so this measures the model and the optimizer, not the input
+pipeline. Reports, per compute dtype, samples/s at one seed and, per seed count S, the wall time
+of one vmapped step of S seeds and its ratio to one seed.
 Each row also carries XLA's floating-point operation count of the lowered step and the rate it
 implies (TFLOP/s), and counts the step's convolutions, all and distinct: XLA's GPU backend
 autotunes every distinct one while compiling, so the distinct count tracks the step's compile time
@@ -112,10 +113,12 @@ def measure_loop(args, cams) -> dict:
 
     from train import record_missing
     from wavelet_jax.train import train_and_evaluate
+    from wavelet_jax.train.config import check_config
 
     tmp = Path(tempfile.mkdtemp(prefix="train_loop_"))
     try:
         config = loop_config(args, cams, tmp)
+        check_config(config)  # before anything is recorded
         t_record = time.perf_counter()
         record_missing(config)  # train.py's recording: nothing where --loop-data holds the episodes
         t_call = time.perf_counter()
@@ -142,7 +145,8 @@ def measure_loop(args, cams) -> dict:
     loop_sps = (steps - 1) / after_first if steps > 1 else None
     return {"task": args.task, "steps": steps, "seeds": args.loop_seeds, "dtype": args.seed_dtype,
            "episodes": args.loop_episodes, "record_s": t_call - t_record,
-           "start_to_first_step_s": first[0] - T_PROCESS - (t_call - t_record), "call_to_first_step_s": first[0] - t_call,
+           "start_to_first_step_s": first[0] - T_PROCESS - (t_call - t_record),
+           "call_to_first_step_s": first[0] - t_call,
            "first_step_s": t["first_step_s"], "steps_per_s": sps, "samples_per_s": sps and sps * per_step,
            "loop_steps_per_s": loop_sps, "loop_samples_per_s": loop_sps and loop_sps * per_step,
            "validations": len(val_steps), "validation_s": t.get("validation_s", 0.0),
@@ -333,7 +337,8 @@ def main(argv=None) -> int:
               "timing_lock": args.timing_lock, "backgrounds": args.backgrounds, "count_only": args.count_only,
               "dtypes": {}, "seeds": {}}
     if args.loop:  # first: its first step compiles as a fresh train.py's does
-        result["loop"] = measure_loop(args, cams)
+        with timing_turn("the loop", args.timing_lock):
+            result["loop"] = measure_loop(args, cams)
         write_result(args.out, result)
     jobs = [("dtype", d, 1) for d in args.dtypes.split(",") if d] + [("seeds", args.seed_dtype, int(s)) for s in args.seeds.split(",") if s]
     done = {}
