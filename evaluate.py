@@ -9,11 +9,10 @@
 Writes eval.json, eval.md (per-stage success: mean +- std over seeds, 95% Wilson intervals),
 success.png and videos/episode_<i>.mp4 (with the reached stage overlaid) to --out (default
 <workdir>/eval/<checkpoint>). Every seed sees the same test episodes (spawns from --eval-seed).
+Bad input is one line ``error: ...`` on stderr and exit code 2 (``--debug``: a traceback).
 """
 
 from __future__ import annotations
-
-import sys
 
 from absl import app, flags, logging
 
@@ -43,6 +42,7 @@ flags.DEFINE_integer("recorder_seed", None, "--policy scripted: run the recorder
 flags.DEFINE_enum("physics_impl", "jax", ["jax", "warp"], "MJX's implementation of the physics: jax (any "
                   "machine) or warp (MuJoCo Warp's kernels, for NVIDIA GPUs; needs warp-lang: pip install -e "
                   "'.[warp]').")
+flags.DEFINE_bool("debug", False, "A traceback for input errors too (printed as one line otherwise).")
 FLAGS = flags.FLAGS
 
 
@@ -51,7 +51,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     if not flags.FLAGS["verbosity"].present:  # orbax's per-save INFO lines would bury the progress bar
         logging.set_verbosity(logging.WARNING)
-    from wavelet_jax.cli import ArgumentValueError, parse_hw
+    from wavelet_jax.cli import UserError, parse_hw, report
     from wavelet_jax.evaluation.evaluate import EvaluationError, evaluate_scripted, evaluate_workdir, sweep
 
     try:
@@ -79,9 +79,10 @@ def main(argv):
                                  execution=FLAGS.execution, physics_impl=FLAGS.physics_impl)
         else:
             raise EvaluationError("give --workdir, --sweep or --policy scripted --task T")
-    except (EvaluationError, ArgumentValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    except UserError as e:
+        if FLAGS.debug:
+            raise
+        return report(e)
     from wavelet_jax.evaluation.report import table_markdown
 
     print(table_markdown(r["title"], r["table"]))
@@ -89,4 +90,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    from wavelet_jax.cli import absl_flags_parser
+
+    app.run(main, flags_parser=absl_flags_parser)

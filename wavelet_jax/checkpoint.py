@@ -8,8 +8,9 @@ Layout of a workdir::
     metrics.jsonl, tensorboard/
 
 ``meta`` holds the config, the normalisation statistics, the seeds and the per-seed best steps, so
-``load_policy(workdir)`` needs no dataset and no training code. An unreadable step is reported and
-the next older one used. Latest checkpoints hold the parameters as one flat vector
+``load_policy(workdir)`` needs no dataset and no training code. Saves are synchronous (a failed write
+raises in its call), each step into a temporary folder renamed when complete. An unreadable step is
+reported and the next older one used. Latest checkpoints hold the parameters as one flat vector
 (``wavelet_jax.flat``); ``restore_latest`` refuses one that holds the tree (an older layout).
 """
 
@@ -27,6 +28,8 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from wavelet_jax.cli import UserError
+from wavelet_jax.data import episodes
 from wavelet_jax.data.stats import NormStats
 from wavelet_jax.flat import FlatLayout
 from wavelet_jax.models.common import REMOVED_KEYS as REMOVED_MODEL_KEYS
@@ -35,9 +38,11 @@ from wavelet_jax.policies import build_policy, zeros_batch
 log = logging.getLogger(__name__)
 
 
+class CheckpointError(UserError, RuntimeError):
+    """No usable checkpoint (missing, of an older layout, of another run, or every step unreadable), or
+    a checkpoint write that failed."""
 
-class CheckpointError(RuntimeError):
-    """No usable checkpoint (missing, of an older layout, or every step unreadable)."""
+    hint = "pass the workdir of a train.py run of this config, or train in a new --workdir"
 
 
 _READ_ONLY_NOTICE = "Given directory is read only"  # orbax warns so for every read-only manager
@@ -47,12 +52,20 @@ def _not_read_only_notice(record: logging.LogRecord) -> bool:
     return not str(record.msg).startswith(_READ_ONLY_NOTICE)
 
 
+class _StepFolder(ocp.path.atomicity.AtomicRenameTemporaryPath):
+    """Orbax's step folder, renamed when complete; ``at_boundary`` is called before the rename."""
+
+    async def finalize(self):
+        episodes.at_boundary("checkpoint_rename", self.get_final())
+        await super().finalize()
+
+
 def _manager(directory: Path, keep: int, read_only: bool = False) -> ocp.CheckpointManager:
     # A read-only manager keeps nothing and saves nothing; saying so up front spares orbax's
     # warnings that it overrode those options.
     options = ocp.CheckpointManagerOptions(
         max_to_keep=None if read_only else keep, save_interval_steps=0 if read_only else 1,
-        create=not read_only, read_only=read_only, enable_async_checkpointing=not read_only,
+        create=not read_only, read_only=read_only, enable_async_checkpointing=False, temporary_path_class=_StepFolder,
     )
     absl_log = logging.getLogger("absl")
     absl_log.addFilter(_not_read_only_notice)
@@ -102,21 +115,25 @@ def _try_steps(mngr: ocp.CheckpointManager, restore_fn, what: str):
     for step in steps:
         try:
             return step, restore_fn(step)
-        except CheckpointError:
+        except UserError:  # not a damaged step: a checkpoint of another run, say
             raise
         except Exception as e:  # orbax raises many types for a damaged step
             msg = f"{what} checkpoint step {step} in {mngr.directory} is unreadable ({type(e).__name__}: {e})"
-            log.warning(msg + "; trying an older step")
             print(f"warning: {msg}; trying an older step", flush=True)
             errors.append(msg)
     raise CheckpointError("; ".join(errors))
 
 
-def restore_latest(mngr: ocp.CheckpointManager, abstract_state, data_iter=None):
-    """-> (step, state, meta) of the newest readable checkpoint (restoring ``data_iter`` in place)."""
+def restore_latest(mngr: ocp.CheckpointManager, abstract_state, data_iter=None, check=None):
+    """-> (step, state, meta) of the newest readable checkpoint (restoring ``data_iter`` in place).
+    ``check(meta, step folder)`` sees each step's meta before its state is read (it raises
+    ``CheckpointError`` for a checkpoint of another run)."""
     import grain
 
     def restore(step):
+        if check is not None:
+            check(mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
+                  Path(mngr.directory) / str(step))
         try:
             params = _item_metadata(mngr, step, "state")["params"]
         except Exception:  # noqa: BLE001 -- an unreadable step: the restore below reports it
@@ -142,7 +159,7 @@ def load_meta(workdir: str | os.PathLike) -> dict:
     fields of ``REMOVED_MODEL_KEYS``."""
     path = Path(workdir) / "config.json"
     if not path.exists():
-        raise CheckpointError(f"{workdir}: not a training workdir (no config.json)")
+        raise CheckpointError(f"{workdir}: not a training workdir (no config.json); pass the workdir of a train.py run")
     meta = json.loads(path.read_text())
     for key in REMOVED_MODEL_KEYS:
         meta.get("config", {}).get("model", {}).pop(key, None)

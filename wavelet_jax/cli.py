@@ -1,14 +1,48 @@
-"""Parsers for command-line values (HxW sizes, KEY=VALUE pairs, scalars). Each raises
-:class:`ArgumentValueError`: a ``ValueError`` that argparse, given the parser as a ``type=``, prints as it is.
+"""Parsers for command-line values (HxW sizes, KEY=VALUE pairs, scalars), and the command-line tools'
+one-line error report. Each parser raises :class:`ArgumentValueError`: a ``ValueError`` that argparse,
+given the parser as a ``type=``, prints as it is.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import sys
 
 
-class ArgumentValueError(ValueError, argparse.ArgumentTypeError):
+class UserError(Exception):
+    """Bad input (a flag, config field, file, dataset or workdir), named in the message; the base of the
+    project's own errors. ``train.py``, ``evaluate.py`` and the recorder print it with ``report``."""
+
+    hint = ""  # what to do about it, appended by ``report`` to a message that does not say
+
+
+def report(e: BaseException) -> int:
+    """Prints ``error: <message>[; <hint>]`` as one line on stderr; returns the exit code, 2."""
+    msg = " ".join(str(e.args[0] if isinstance(e, KeyError) and e.args else e).split())
+    hint = getattr(e, "hint", "")
+    print(f"error: {msg}{'; ' + hint if hint and '; ' not in msg else ''}", file=sys.stderr)
+    return 2
+
+
+def absl_flags_parser(argv):
+    """``app.run(main, flags_parser=absl_flags_parser)``: a flag or ``--config`` override that does not
+    parse (unknown field, wrong type, unknown variant) is reported as one line, exit code 2 (a traceback
+    with ``--debug``)."""
+    from absl import flags
+
+    try:
+        return flags.FLAGS(argv)
+    except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as e:
+        if "--debug" in argv:
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) else str(e)
+        if isinstance(e, AttributeError):  # ml_collections names only the field
+            msg = f"--config: no config field {msg.strip(chr(34))}"
+        sys.exit(report(UserError(f"{msg}; see --helpfull for the flags, configs/common.py for the config fields")))
+
+
+class ArgumentValueError(UserError, ValueError, argparse.ArgumentTypeError):
     """A command-line value that does not parse; the message names it and says what was expected."""
 
 

@@ -16,10 +16,12 @@ REPO = Path(__file__).resolve().parents[2]
 LENGTHS = (24, 28, 20, 26, 22)
 
 
-def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0, shared_background=False) -> Path:
+def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0, shared_background=False,
+                  recorded=False) -> Path:
     """Episodes whose actions are a smooth function of time and of a per-episode offset that the
     image brightness reveals, so a policy can lower its loss quickly. ``shared_background``: every
-    episode has the same background image (as in a simulated task)."""
+    episode has the same background image (as in a simulated task). ``recorded``: marked as the
+    recorder's (``episodes.RECORDED_ATTR``), so train.py may record more into the directory."""
     rng = np.random.default_rng(seed)
     shared = rng.integers(40, 200, (*size, 3)).astype(np.uint8)
     directory.mkdir(parents=True, exist_ok=True)
@@ -37,7 +39,7 @@ def write_dataset(directory: Path, lengths=LENGTHS, size=(64, 64), seed: int = 0
         background = shared if shared_background else rng.integers(40, 200, (*size, 3)).astype(np.uint8)
         write_episode(
             directory / f"episode_{i}.hdf5", qpos=qpos, qvel=np.zeros_like(qpos), action=action,
-            images={"top": frames}, background={"top": background},
+            images={"top": frames}, background={"top": background}, attrs={"scripted": True} if recorded else None,
         )
     return directory
 
@@ -67,19 +69,15 @@ def tiny_config(data_dir: Path, **overrides):
     return c
 
 
-def run_train_subprocess(config, workdir: Path, env_extra=None, wait=True, **popen_kw):
-    """Runs ``train_and_evaluate`` of a JSON-serialised config in a fresh Python process."""
+def run_train_subprocess(config, workdir: Path, env_extra=None, wait=True, kill_at=("", ""), **popen_kw):
+    """Runs what train.py runs (``tests/train/kill_at.py``: record the missing episodes, then
+    ``train_and_evaluate``) for a JSON-serialised config in a fresh Python process; ``kill_at`` =
+    (point, where) SIGKILLs it at that ``episodes.at_boundary`` call."""
     cfg_path = Path(workdir).parent / f"{Path(workdir).name}_config.json"
     cfg_path.write_text(json.dumps(config.to_dict()))
-    code = (
-        "import json, sys, ml_collections\n"
-        "from wavelet_jax.train import train_and_evaluate\n"
-        "cfg = ml_collections.ConfigDict(json.load(open(sys.argv[1])))\n"
-        "print(json.dumps(train_and_evaluate(cfg, sys.argv[2])), flush=True)\n"
-    )
     env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
     env.update(env_extra or {})
-    cmd = [sys.executable, "-c", code, str(cfg_path), str(workdir)]
+    cmd = [sys.executable, str(REPO / "tests/train/kill_at.py"), str(cfg_path), str(workdir), *kill_at]
     if not wait:
         return subprocess.Popen(cmd, env=env, cwd=REPO, **popen_kw)
     return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)

@@ -1,4 +1,5 @@
-"""train.py records a dataset the config names but lacks (the recorder stood in by a fake module)."""
+"""train.py records a dataset the config names but lacks (the recorder stood in by a fake module), and
+never into a directory of episodes written by other software."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def recorder(monkeypatch):
 def test_missing_episodes_are_recorded_before_training(tmp_path, recorder):
     import train
 
-    config = tiny_config(write_dataset(tmp_path / "data"))
+    config = tiny_config(write_dataset(tmp_path / "data", recorded=True))
     train.record_missing(config)
     assert recorder == []  # the dataset holds its episodes
     config.data.episodes = len(LENGTHS) + 3
@@ -38,3 +39,15 @@ def test_missing_episodes_are_recorded_before_training(tmp_path, recorder):
     config.data.record_if_missing = False
     with pytest.raises(ConfigError, match="lacks 3 of config.data.episodes = 8 episodes, and config.data.record_if_missing"):
         train.record_missing(config)
+
+
+def test_a_directory_of_other_software_is_only_read(tmp_path, recorder):
+    import train
+
+    config = tiny_config(write_dataset(tmp_path / "data"))  # no recorder attribute: ACT's files, say
+    config.data.episodes, config.data.record_if_missing = 50, True
+    train.record_missing(config, episodes_given=False)
+    assert recorder == [] and config.data.episodes == len(LENGTHS)  # all of its episodes, none recorded
+    config.data.episodes = 50
+    train.record_missing(config)
+    assert recorder == [] and config.data.episodes == 50  # asked for: train_and_evaluate refuses the shortfall

@@ -1,12 +1,10 @@
-"""Training run: seeds, resume, kill/resume determinism, NaN guard, config errors, sharding."""
+"""Training run: seeds, resume, NaN guard, config errors, sharding (kills: test_kill_points.py)."""
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
-import signal
 import time
 from pathlib import Path
 
@@ -164,31 +162,6 @@ def test_load_policy_best_and_errors(run_s2, tmp_path):
         load_policy(wd, 7)
     with pytest.raises(CheckpointError, match="not a training workdir"):
         load_policy(tmp_path)
-
-
-def test_kill_and_resume_is_bit_identical(data_dir, tmp_path):
-    cfg = tiny_config(data_dir, num_steps=16, checkpoint_every=2, log_every=2, val_every=8)
-    ref = tmp_path / "ref"
-    r = run_train_subprocess(cfg, ref)
-    assert r.returncode == 0, r.stderr[-3000:]
-    killed = tmp_path / "killed"
-    proc = run_train_subprocess(cfg, killed, wait=False)
-    deadline = time.time() + 300
-    ck = killed / "checkpoints"
-    # Kill once a checkpoint past step 4 exists, i.e. mid-run.
-    while time.time() < deadline:
-        steps = [int(p.name) for p in ck.iterdir() if p.name.isdigit()] if ck.exists() else []
-        if steps and max(steps) >= 6 or proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    r = run_train_subprocess(cfg, killed)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "resuming" in r.stdout
-    for a, b in zip(_leaves(final_params(ref)), _leaves(final_params(killed))):
-        np.testing.assert_array_equal(a, b)
 
 
 def test_nan_stops_run_and_keeps_last_checkpoint(data_dir, tmp_path, monkeypatch):

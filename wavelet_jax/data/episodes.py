@@ -12,6 +12,8 @@ One file per episode, ``episode_{i}.hdf5``::
     /spawn                          group of arrays (object poses), attrs seed, task
 
 ACT's own files have no background group and no spawn; readers fall back to the first frame.
+A directory whose episodes lack the root attribute ``scripted`` (``RECORDED_ATTR``, set by
+``wavelet_jax.data.record``) was written by other software: training reads it and writes nothing there.
 
 Files are written atomically (``atomic_path``: a crash leaves no file or a complete one). Every
 reading problem raises ``EpisodeError`` naming the file and the problem.
@@ -32,6 +34,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from wavelet_jax.cli import UserError
+
 EPISODE_PATTERN = re.compile(r"^episode_(\d+)\.hdf5$")
 # Temporary files start with a dot, so neither this module nor ACT's `episode_*.hdf5` globbing
 # ever mistakes one for an episode.
@@ -43,10 +47,19 @@ IMAGES = "observations/images"
 BACKGROUND = "observations/background"
 ACTION = "action"
 SPAWN = "spawn"
+RECORDED_ATTR = "scripted"
 
 
-class EpisodeError(ValueError):
+def at_boundary(point: str, where) -> None:
+    """Called at each point a kill must leave files a relaunch completes: ``"rename"`` (``where``: the
+    final path; its data is written, not yet renamed) and the training loop's checkpoint points. Does
+    nothing; a test replaces it to kill a run at one such point."""
+
+
+class EpisodeError(UserError, ValueError):
     """A problem with an episode file or an episode directory; the message names the path."""
+
+    hint = "repair, replace or remove that file (or name another config.data.dir)"
 
 
 def episode_path(data_dir: str | os.PathLike, index: int) -> Path:
@@ -101,6 +114,7 @@ def atomic_path(path: str | os.PathLike):
     try:
         yield tmp
         _fsync(tmp)
+        at_boundary("rename", path)
         os.replace(tmp, path)
         _fsync(path.parent)
     except BaseException:
@@ -228,6 +242,16 @@ def list_episodes(data_dir: str | os.PathLike, *, require: bool = True) -> list[
     if require and not found:
         raise EpisodeError(f"{data_dir}: no episode_*.hdf5 files in the directory")
     return [p for _, p in sorted(found)]
+
+
+def written_by_recorder(data_dir: str | os.PathLike) -> bool:
+    """True unless an episode of ``data_dir`` lacks the recorder's attribute ``RECORDED_ATTR`` (then
+    the directory is read-only to training: nothing is recorded or cached into it)."""
+    for path in list_episodes(data_dir, require=False):
+        with open_episode(path) as f:
+            if not f.attrs.get(RECORDED_ATTR, False):
+                return False
+    return True
 
 
 def open_episode(path: str | os.PathLike) -> h5py.File:

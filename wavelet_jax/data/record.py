@@ -39,7 +39,7 @@ import numpy as np
 
 import envs
 from envs import scripted
-from wavelet_jax.cli import parse_hw
+from wavelet_jax.cli import UserError, parse_hw, report
 from wavelet_jax.data import episodes as episodes_lib
 from wavelet_jax.data.stats import write_json_atomic
 
@@ -48,7 +48,7 @@ LOG_NAME = "record_log.json"
 _MATCHED = ("task", "seed", "image_size", "cameras", "env_overrides")
 
 
-class RecordError(ValueError):
+class RecordError(UserError, ValueError):
     """Bad recorder input or an output directory that cannot be used; the message says why."""
 
 
@@ -128,6 +128,7 @@ def _existing(out: Path, settings: dict) -> tuple[int, int]:
     next_attempt = 0
     for p in paths:
         try:
+            episodes_lib.validate_episode(p, settings["cameras"], settings["image_size"])
             e = read_stored(p)
         except episodes_lib.EpisodeError as err:
             raise RecordError(f"{err}; delete it and --resume again") from None
@@ -220,7 +221,7 @@ def record_dataset(
     plan_all = scripted.no_replay(env, batch_size)
 
     static_attrs = {
-        "scripted": True,
+        episodes_lib.RECORDED_ATTR: True,
         "env_overrides": overrides_json,
         "image_size": np.asarray(image_size, np.int32),
         "cameras": np.asarray(cameras, dtype=h5py.string_dtype()),
@@ -405,6 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help='extra envs.make overrides as JSON, e.g. \'{"table_color": ["default", "white"]}\'',
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--debug", action="store_true", help="a traceback for input errors too")
     args = parser.parse_args(argv)
     try:
         overrides = json.loads(args.env)
@@ -417,9 +419,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         record_dataset(task=args.task, out=args.out, episodes=args.episodes, seed=args.seed, cameras=cameras,
                        image_size=parse_image_size(args.image), batch_size=args.batch, resume=args.resume,
                        env_overrides=_overrides_from_json(json.dumps(overrides)), progress=not args.no_progress)
-    except RecordError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except UserError as e:
+        if args.debug:
+            raise
+        return report(e)
     return 0
 
 

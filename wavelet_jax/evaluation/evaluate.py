@@ -22,6 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from wavelet_jax import checkpoint as ckpt
+from wavelet_jax.cli import UserError
 from wavelet_jax.data.stats import write_json_atomic
 from wavelet_jax.evaluation import report
 from wavelet_jax.evaluation.harness import (Execution, PolicyController, episode_keys, execution_of, make_env,
@@ -31,7 +32,7 @@ __all__ = ["EvaluationError", "evaluate_workdir", "precompile_workdir", "evaluat
            "parse_occlusion", "parse_execution", "execution_tag"]
 
 
-class EvaluationError(ValueError):
+class EvaluationError(UserError, ValueError):
     """Bad evaluation input; raised before any work starts."""
 
 
@@ -293,7 +294,7 @@ def evaluate_scripted(task: str, *, episodes: int = 100, image_size=(120, 160), 
     bar.close()
     table = report.stage_table([res["stages"]], env.stage_names)
     extra = {"task": task, "method": "scripted", "episodes": episodes, "eval_seed": eval_seed,
-             "recorder_seed": recorder_seed, "episode_length": env.episode_length,
+             "recorder_seed": recorder_seed, "episode_length": env.episode_length, "table_color": table_color or "default",
              "image_size": list(image_size) if cameras else None, "cameras": list(cameras),
              "failures": [int(i) for i in np.flatnonzero(~res["stages"].all(axis=1))],
              "wall_time_s": time.time() - t0, "device": jax.devices()[0].device_kind,

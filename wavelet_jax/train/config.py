@@ -8,6 +8,7 @@ import math
 import ml_collections
 from envs import CAMERAS, TASKS
 
+from wavelet_jax.cli import UserError
 from wavelet_jax.policies import POLICIES, build_policy
 
 __all__ = ["ConfigError", "check_config", "config_fingerprint"]
@@ -15,8 +16,10 @@ __all__ = ["ConfigError", "check_config", "config_fingerprint"]
 MIN_IMAGE = 32  # one cell of the stride-32 trunk
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A run config that cannot work; the message names the field and the value."""
+
+    hint = "fix that field (--config.<field>=<value>; configs/common.py lists them)"
 
 
 def _positive(config, name: str) -> None:

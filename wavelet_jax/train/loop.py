@@ -24,10 +24,11 @@ import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
 from wavelet_jax import checkpoint as ckpt
+from wavelet_jax.cli import UserError
 from wavelet_jax.data import episodes
 from wavelet_jax.data import memory as data_memory
 from wavelet_jax.data import pipeline
-from wavelet_jax.data.stats import load_or_compute_stats, write_json_atomic
+from wavelet_jax.data.stats import compute_stats, load_or_compute_stats, write_json_atomic
 from wavelet_jax.models.common import count_params
 from wavelet_jax.models.xla import compile_options
 from wavelet_jax.policies import build_policy, zeros_batch
@@ -39,12 +40,12 @@ from wavelet_jax.train.sharding import make_layout, over_seeds, over_seeds_eval
 from wavelet_jax.train.state import create_train_state, make_eval_step, make_optimizer, make_train_step, update_best
 
 __all__ = ["train_and_evaluate", "NonFiniteLossError", "ConfigError", "data_dir_of", "dataset_shortfall",
-           "loader_kwargs", "write_config"]
+           "loader_kwargs", "write_config", "check_workdir"]
 
 log = logging.getLogger(__name__)
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(UserError, RuntimeError):
     """The loss became NaN or inf; the run stopped and the last good checkpoint is intact."""
 
 
@@ -89,20 +90,30 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _same_run(old: dict, config, where: str) -> None:
+    old_fp, new_fp = config_fingerprint(ml_collections.ConfigDict(old)), config_fingerprint(config)
+    if old_fp != new_fp:
+        diff = sorted(k for k in set(old_fp) | set(new_fp) if old_fp.get(k) != new_fp.get(k))
+        raise ConfigError(f"{where} holds a run with a different config (fields {diff}); "
+                          "use another --workdir or the same config")
+
+
+def check_workdir(config, workdir: str | os.PathLike) -> None:
+    """Raises ``ConfigError`` unless ``workdir`` is new or holds this run (its ``config.json`` describes
+    the same run); checkpoints without a ``config.json`` are refused. Reads only."""
+    workdir = Path(workdir)
+    if (workdir / "config.json").exists():
+        _same_run(ckpt.load_meta(workdir)["config"], config, f"workdir {workdir}")
+    elif any(p.is_dir() and any(p.iterdir()) for p in (workdir / "checkpoints", workdir / "best")):
+        raise ConfigError(f"{workdir / 'config.json'}: missing, but the workdir holds checkpoints; put the run's "
+                          "config.json back or use another --workdir")
+
+
 def write_config(workdir: Path, config, stats, seeds) -> None:
     """Writes ``config.json`` (atomically); an existing one must describe the same run."""
-    path = workdir / "config.json"
-    meta = _meta(config, stats, seeds)
-    if path.exists():
-        old = ckpt.load_meta(workdir)
-        old_fp = config_fingerprint(ml_collections.ConfigDict(old["config"]))
-        new_fp = config_fingerprint(config)
-        if old_fp != new_fp:
-            diff = sorted(k for k in set(old_fp) | set(new_fp) if old_fp.get(k) != new_fp.get(k))
-            raise ConfigError(f"workdir {workdir} holds a run with a different config (fields {diff}); "
-                              "use another --workdir or the same config")
+    check_workdir(config, workdir)
     if jax.process_index() == 0:
-        write_json_atomic(path, meta)
+        write_json_atomic(workdir / "config.json", _meta(config, stats, seeds))
 
 
 def _init_distributed(config) -> None:
@@ -175,8 +186,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     -> ``evaluator(variables of every seed) -> {name: [S]}``, the rollouts that ``config.eval.every``
     > 0 and fine-tuning's ``eval_at_end`` need (train.py passes ``harness.TrainingEvaluator``).
 
-    Raises ``ConfigError`` (before any work) for a bad config or a missing dataset,
-    ``NonFiniteLossError`` when the loss stops being finite (the last good checkpoint stays intact).
+    Everything is checked before anything is written: ``ConfigError`` for a bad config, a short dataset
+    or a workdir of another run, ``EpisodeError`` for a bad episode, ``CheckpointError`` for a checkpoint
+    that cannot be resumed. ``NonFiniteLossError`` when the loss stops being finite, ``CheckpointError``
+    when a checkpoint write fails (the run stops; the last good checkpoint stays intact).
     """
     check_config(config)
     if int(config.eval.every) > 0 and make_evaluator is None:
@@ -185,25 +198,26 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     ft = finetune.setup(config, workdir, make_evaluator)  # a no-op without config.finetune; checks it now
     pdef = build_policy(config)
     pretrained = load_pretrained(config, pdef)  # None without config.pretrained files; checks them now
-    missing = dataset_shortfall(config)
-    if missing:
-        raise ConfigError(f"config.data.dir {data_dir_of(config)} lacks {missing} of config.data.episodes = "
-                          f"{config.data.episodes} episodes; train.py records them (python -m wavelet_jax.data.record "
-                          "records a dataset on its own)")
-    _init_distributed(config)
+    data_dir = data_dir_of(config)
+    ours = episodes.written_by_recorder(data_dir)
+    if missing := dataset_shortfall(config):
+        raise ConfigError(f"config.data.dir {data_dir} lacks {missing} of config.data.episodes = {config.data.episodes} "
+                          "episodes; " + ("train.py records them (python -m wavelet_jax.data.record records a dataset "
+                                          "on its own)" if ours else "its episodes were not written by "
+                                          "wavelet_jax.data.record, so nothing is recorded into it: lower "
+                                          "config.data.episodes or name another config.data.dir"))
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    check_workdir(config, workdir)
+    _init_distributed(config)
     t_start = time.time()
     seeds = [int(config.seed) + i for i in range(int(config.num_seeds))]
     S, B, H = len(seeds), int(config.batch_size), int(config.horizon)
     cameras = tuple(config.cameras)
 
-    data_dir = data_dir_of(config)
     # Where a command's time goes (summary.json "timing_s").
     timing = {"data_s": time.time() - t_start}
-    train_infos = pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))
-    stats = load_or_compute_stats(data_dir, [i.path for i in train_infos])
-    write_config(workdir, config, stats, seeds)
+    train_paths = [i.path for i in pipeline.select_episodes(data_dir, cameras, "train", **loader_kwargs(config))]
+    stats = load_or_compute_stats(data_dir, train_paths) if ours else compute_stats(train_paths)
 
     example = zeros_batch(config, 1)
     abstract_vars = jax.eval_shape(pdef.init, jax.random.key(0), example)
@@ -284,16 +298,47 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             ahead = _AheadCompile(jobs)
 
     t_state = time.time()
-    mngr = ckpt.latest_manager(workdir, keep=int(config.keep_checkpoints))
-    best_mngr = ckpt.best_manager(workdir)
-    if mngr.all_steps():
-        start_step, state, _ = ckpt.restore_latest(mngr, abstract_state, data_iter)
-        start_step = int(start_step)
-        print(f"resuming {workdir} from step {start_step}", flush=True)
-    else:
-        start_step, state = 0, fresh_state()
+    keep = int(config.keep_checkpoints)
+    mngr = ckpt.latest_manager(workdir, keep) if (workdir / "checkpoints").is_dir() else None
+    last_saved = None
+    if mngr is not None and mngr.all_steps():  # the newest readable step of this run
+        last_saved, state, _ = ckpt.restore_latest(
+            mngr, abstract_state, data_iter, check=lambda meta, where: _same_run(meta["config"], config, f"checkpoint {where}"))
+        print(f"resuming {workdir} from step {last_saved}", flush=True)
+    start_step = int(last_saved or 0)
+    state = fresh_state() if last_saved is None else state
     state = jax.block_until_ready(ft.begin(state, start_step, pdef, tx))
     timing["setup_state_s"] = time.time() - t_state
+    workdir.mkdir(parents=True, exist_ok=True)  # every check is done: the first write
+    write_config(workdir, config, stats, seeds)
+    mngr = ckpt.latest_manager(workdir, keep) if mngr is None else mngr
+    best_mngr = ckpt.best_manager(workdir)
+
+    def commit(manager, step, what, **items):
+        """Writes one checkpoint step synchronously; a failed write stops the run, naming the last good one."""
+        try:
+            manager.save(step, args=ocp.args.Composite(**items), force=True)
+        except Exception as e:  # noqa: BLE001 -- orbax and the file system raise many types
+            raise ckpt.CheckpointError(
+                f"{manager.directory}: writing the {what} checkpoint of step {step} failed ({type(e).__name__}: {e}); "
+                f"the run stopped with its last good checkpoint at step {last_saved} in {mngr.directory}; free space "
+                "or fix the folder, then run the same command again") from e
+        episodes.at_boundary(what, step)
+
+    def save_best(step):
+        best = {"params": state.best_params.tree(), "consts": state.consts}  # the tree, as load_policy reads it
+        commit(best_mngr, step, "best", params=ocp.args.StandardSave(best), meta=ocp.args.JsonSave(_meta(
+            config, stats, seeds, {"best_step": _host(state.best_step).tolist(), "best_val": _host(state.best_val).tolist()})))
+
+    # Steps past the resumed one (unreadable latest ones; best ones written before a kill that came
+    # ahead of their latest checkpoint) are written again on the way; the best parameters of the
+    # resumed state are written where the kill came between the two.
+    for m in (mngr, best_mngr):
+        for s in [s for s in m.all_steps() if s > start_step]:
+            m.delete(s)
+    last_best = int(np.max(_host(state.best_step)))
+    if last_best >= 0 and last_best not in best_mngr.all_steps():
+        save_best(last_best)
 
     writer = MetricsWriter(workdir, start_step)
     num_steps = int(config.num_steps)
@@ -301,7 +346,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     val_every = int(config.val_every)
     ckpt_every = int(config.checkpoint_every)
     eval_every = int(config.eval.every)
-    last_saved = start_step if mngr.all_steps() else None
 
     def save_latest(step):
         items = dict(state=ocp.args.StandardSave(state),
@@ -310,7 +354,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             import grain
 
             items["data_iter"] = grain.checkpoint.CheckpointSave(data_iter)
-        mngr.save(step, args=ocp.args.Composite(**items), force=True)
+        commit(mngr, step, "latest", **items)
 
     def validate(step):
         nonlocal state, eval_step
@@ -336,12 +380,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         writer.write(step, "val", {"l1": val, "best_l1": np.minimum(val, prev_best)})
         ft.on_validation(step, state, writer)
         if improved.any():
-            best = {"params": state.best_params.tree(), "consts": state.consts}  # the tree, as load_policy reads it
-            best_mngr.save(step, args=ocp.args.Composite(
-                params=ocp.args.StandardSave(best),
-                meta=ocp.args.JsonSave(_meta(config, stats, seeds, {"best_step": _host(state.best_step).tolist(),
-                                             "best_val": _host(state.best_val).tolist()})),
-            ), force=True)
+            save_best(step)
         dt = time.time() - t_val
         timing.setdefault("first_validation_s", dt)
         timing["validation_s"] = timing.get("validation_s", 0.0) + dt
