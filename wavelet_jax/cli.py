@@ -39,6 +39,8 @@ def absl_flags_parser(argv):
         msg = e.args[0] if isinstance(e, KeyError) else str(e)
         if isinstance(e, AttributeError):  # ml_collections names only the field
             msg = f"--config: no config field {msg.strip(chr(34))}"
+        elif "Traceback" in msg:  # the config file's own error, with its traceback
+            msg = "--config: " + msg.strip().splitlines()[-1].split(": ", 1)[-1]
         sys.exit(report(UserError(f"{msg}; see --helpfull for the flags, configs/common.py for the config fields")))
 
 

@@ -354,8 +354,8 @@ def test_cli_reports_bad_input(smoke_workdir):
     cmd = [sys.executable, str(REPO / "evaluate.py"), "--workdir", str(smoke_workdir), "--table_color", "pink"]
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300,
                        env=dict(os.environ, JAX_PLATFORMS="cpu"))
-    assert p.returncode == 1, p.stderr
-    assert "error: --table-color 'pink'" in p.stderr
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.startswith("error: --table-color 'pink'") and len(p.stderr.strip().splitlines()) == 1
 
 
 # --------------------------------------------------------------------------------------------------

@@ -145,13 +145,6 @@ def test_output_path_that_is_a_file(tmp_path):
         record.record_dataset(out=f, episodes=1, progress=False, **RECORD)
 
 
-def test_image_size_parsing():
-    assert record.parse_image_size("480x640") == (480, 640)
-    for bad in ("480", "480x", "axb", "0x10"):
-        with pytest.raises(record.RecordError):
-            record.parse_image_size(bad)
-
-
 def test_command_line(recorded, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
         record.main(["--help"])

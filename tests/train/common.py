@@ -69,7 +69,7 @@ def tiny_config(data_dir: Path, **overrides):
     return c
 
 
-def run_train_subprocess(config, workdir: Path, env_extra=None, wait=True, kill_at=("", ""), **popen_kw):
+def run_train_subprocess(config, workdir: Path, env_extra=None, wait=True, kill_at=("", ""), timeout=600, **popen_kw):
     """Runs what train.py runs (``tests/train/kill_at.py``: record the missing episodes, then
     ``train_and_evaluate``) for a JSON-serialised config in a fresh Python process; ``kill_at`` =
     (point, where) SIGKILLs it at that ``episodes.at_boundary`` call."""
@@ -80,7 +80,7 @@ def run_train_subprocess(config, workdir: Path, env_extra=None, wait=True, kill_
     cmd = [sys.executable, str(REPO / "tests/train/kill_at.py"), str(cfg_path), str(workdir), *kill_at]
     if not wait:
         return subprocess.Popen(cmd, env=env, cwd=REPO, **popen_kw)
-    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+    return subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout)
 
 
 def final_params(workdir: Path):

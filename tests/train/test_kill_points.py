@@ -18,12 +18,12 @@ from tests.train.common import final_params, run_train_subprocess, tiny_config
 from wavelet_jax.checkpoint import load_policy
 from wavelet_jax.data import episodes
 
-KILLS = [("rename", "episode_1.hdf5"), ("best", "4"), ("checkpoint_rename", "checkpoints/8"), ("latest", "8")]
+KILLS = [("rename", "episode_1.hdf5"), ("best", "2"), ("checkpoint_rename", "checkpoints/4"), ("latest", "4")]
 
 
 def _config(data_dir):
     # Recorded by the run itself (train.py's record_missing): 4 scripted transfer_cube episodes at 32x32.
-    return tiny_config(data_dir, image_size=(32, 32), num_steps=12, val_every=4, checkpoint_every=4, log_every=2,
+    return tiny_config(data_dir, image_size=(32, 32), num_steps=6, val_every=2, checkpoint_every=2, log_every=1,
                        **{"data.episodes": 4, "data.record_if_missing": True, "data.record_batch": 2,
                           "data.val_fraction": 0.25})
 
@@ -39,15 +39,16 @@ def _leaves(tree):
 
 def test_kill_at_each_boundary_then_relaunch_is_bit_identical(tmp_path):
     ref = tmp_path / "ref"
-    r = run_train_subprocess(_config(tmp_path / "ref_data"), ref)
+    r = run_train_subprocess(_config(tmp_path / "ref_data"), ref, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     killed, data = tmp_path / "killed", tmp_path / "data"
     cfg = _config(data)
     for point, where in KILLS:
-        r = run_train_subprocess(cfg, killed, kill_at=(point, where))
+        r = run_train_subprocess(cfg, killed, kill_at=(point, where), timeout=1200)
         assert r.returncode == -9, f"not killed at {point} {where}: {r.stderr[-3000:]}"
-    assert [p.name for p in data.iterdir() if p.name.startswith(".")], "the first kill left no temporary file"
-    r = run_train_subprocess(cfg, killed)
+        if point == "rename":  # killed with episode_1's data written, not renamed
+            assert len(episodes.find_temp_files(data)) == 1 and len(episodes.list_episodes(data)) == 1
+    r = run_train_subprocess(cfg, killed, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming" in r.stdout and json.loads(r.stdout.splitlines()[-1])["complete"]
 

@@ -76,6 +76,8 @@ def test_bad_inputs_are_one_line_and_change_nothing(run, tmp_path):
                        workdir, dataset)
 
     train("unknown key", "--config.nonexistent=1")
+    cases["unknown variant"] = ("train.py", ["--config", TRAIN[0] + ",nosuch", *TRAIN[1:], f"--config.data.dir={data}",
+                                             f"--workdir={tmp_path / 'wd_variant'}"], tmp_path / "wd_variant", data)
     train("bad type", "--config.batch_size=abc")
     train("float for an int", "--config.num_steps=1.5")
     train("bad value", "--config.batch_size=-4")
@@ -103,7 +105,7 @@ def test_bad_inputs_are_one_line_and_change_nothing(run, tmp_path):
     (tmp_path / "empty").mkdir()
     cases["evaluate.py on an empty workdir"] = ("evaluate.py", ["--workdir", str(tmp_path / "empty")],
                                                 tmp_path / "empty", data)
-    assert len(cases) == 14
+    assert len(cases) == 15
 
     before = {name: _tree_hash(c[2], c[3]) for name, c in cases.items()}
     with ThreadPoolExecutor(2) as pool:
@@ -135,21 +137,19 @@ def test_a_failed_checkpoint_write_stops_the_run_at_its_step(run, tmp_path, monk
     assert not [l for l in (wd / "metrics.jsonl").read_text().splitlines() if json.loads(l)["step"] > 4]
 
 
-def test_a_dataset_in_acts_layout_trains_and_stays_byte_identical(tmp_path):
+def test_a_dataset_in_acts_layout_trains_and_stays_byte_identical(run, tmp_path):
     act = tmp_path / "act"
     act.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(6):  # ACT's layout: sim=True, qpos, qvel, images, action; no background, no spawn
-        T = 30
-        with h5py.File(act / f"episode_{i}.hdf5", "w") as f:
+    # ACT's layout (sim=True, qpos, qvel, images, action; no background, no spawn), with the run's
+    # episodes (its statistics, so its compiled programs).
+    for path in episodes.list_episodes(run[0]):
+        e = episodes.read_episode(path)
+        with h5py.File(act / path.name, "w") as f:
             f.attrs["sim"] = True
-            f["observations/qpos"] = rng.normal(size=(T, 14)).astype(np.float32)
-            f["observations/qvel"] = np.zeros((T, 14), np.float32)
-            f.create_dataset("observations/images/top", data=rng.integers(0, 255, (T, 64, 64, 3), np.uint8),
-                             chunks=(1, 64, 64, 3))
-            f["action"] = rng.normal(size=(T, 14)).astype(np.float32)
+            f["observations/qpos"], f["observations/qvel"], f["action"] = e.qpos, e.qvel, e.action
+            f.create_dataset("observations/images/top", data=e.images["top"], chunks=(1, 64, 64, 3))
     before = _tree_hash(act)
     r = _run("train.py", "--config", *TRAIN, f"--config.data.dir={act}", f"--workdir={tmp_path / 'wd'}")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert _tree_hash(act) == before and sorted(p.name for p in act.iterdir()) == [f"episode_{i}.hdf5" for i in range(6)]
-    assert json.loads((tmp_path / "wd" / "config.json").read_text())["config"]["data"]["episodes"] == 6
+    assert _tree_hash(act) == before and len(list(act.iterdir())) == 5  # nothing recorded or cached there
+    assert json.loads((tmp_path / "wd" / "config.json").read_text())["config"]["data"]["episodes"] == 5

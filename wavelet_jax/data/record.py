@@ -77,14 +77,6 @@ def _overrides_from_json(text: str) -> dict:
     return {k: tup(v) for k, v in json.loads(text).items()}
 
 
-def parse_image_size(text: str) -> tuple[int, int]:
-    """'480x640' -> (480, 640)."""
-    try:
-        return parse_hw(text)
-    except ValueError as e:
-        raise RecordError(str(e)) from None
-
-
 def _check_args(task, episodes, batch_size, image_size, cameras, env_overrides):
     if task not in envs.TASKS:
         raise RecordError(f"unknown task {task!r}; expected one of {envs.TASKS}")
@@ -417,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cameras = tuple(c for c in args.cameras.split(",") if c)
         record_dataset(task=args.task, out=args.out, episodes=args.episodes, seed=args.seed, cameras=cameras,
-                       image_size=parse_image_size(args.image), batch_size=args.batch, resume=args.resume,
+                       image_size=parse_hw(args.image, "--image"), batch_size=args.batch, resume=args.resume,
                        env_overrides=_overrides_from_json(json.dumps(overrides)), progress=not args.no_progress)
     except UserError as e:
         if args.debug:

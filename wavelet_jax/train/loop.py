@@ -201,11 +201,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     data_dir = data_dir_of(config)
     ours = episodes.written_by_recorder(data_dir)
     if missing := dataset_shortfall(config):
-        raise ConfigError(f"config.data.dir {data_dir} lacks {missing} of config.data.episodes = {config.data.episodes} "
-                          "episodes; " + ("train.py records them (python -m wavelet_jax.data.record records a dataset "
-                                          "on its own)" if ours else "its episodes were not written by "
-                                          "wavelet_jax.data.record, so nothing is recorded into it: lower "
-                                          "config.data.episodes or name another config.data.dir"))
+        how = ("train.py records them" if ours else "they are not the recorder's, so nothing is recorded there: "
+               "lower config.data.episodes")
+        raise ConfigError(f"config.data.dir {data_dir} lacks {missing} of config.data.episodes = "
+                          f"{config.data.episodes} episodes; {how}")
     workdir = Path(workdir)
     check_workdir(config, workdir)
     _init_distributed(config)
@@ -298,8 +297,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             ahead = _AheadCompile(jobs)
 
     t_state = time.time()
-    keep = int(config.keep_checkpoints)
-    mngr = ckpt.latest_manager(workdir, keep) if (workdir / "checkpoints").is_dir() else None
+    mngr = ckpt.latest_manager(workdir, int(config.keep_checkpoints)) if (workdir / "checkpoints").is_dir() else None
     last_saved = None
     if mngr is not None and mngr.all_steps():  # the newest readable step of this run
         last_saved, state, _ = ckpt.restore_latest(
@@ -311,7 +309,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     timing["setup_state_s"] = time.time() - t_state
     workdir.mkdir(parents=True, exist_ok=True)  # every check is done: the first write
     write_config(workdir, config, stats, seeds)
-    mngr = ckpt.latest_manager(workdir, keep) if mngr is None else mngr
+    mngr = ckpt.latest_manager(workdir, int(config.keep_checkpoints)) if mngr is None else mngr
     best_mngr = ckpt.best_manager(workdir)
 
     def commit(manager, step, what, **items):
