@@ -13,6 +13,7 @@ import json
 
 import jax
 import numpy as np
+import pytest
 
 from tests.train.common import final_params, run_train_subprocess, tiny_config
 from wavelet_jax.checkpoint import load_policy
@@ -47,7 +48,8 @@ def test_kill_at_each_boundary_then_relaunch_is_bit_identical(tmp_path):
         r = run_train_subprocess(cfg, killed, kill_at=(point, where), timeout=1200)
         assert r.returncode == -9, f"not killed at {point} {where}: {r.stderr[-3000:]}"
         if point == "rename":  # killed with episode_1's data written, not renamed
-            assert len(episodes.find_temp_files(data)) == 1 and len(episodes.list_episodes(data)) == 1
+            with pytest.warns(UserWarning, match="leftover temporary file"):
+                assert len(episodes.find_temp_files(data)) == 1 and len(episodes.list_episodes(data)) == 1
     r = run_train_subprocess(cfg, killed, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming" in r.stdout and json.loads(r.stdout.splitlines()[-1])["complete"]

@@ -120,17 +120,17 @@ def _existing(out: Path, settings: dict) -> tuple[int, int]:
     next_attempt = 0
     for p in paths:
         try:
-            episodes_lib.validate_episode(p, settings["cameras"], settings["image_size"])
             e = read_stored(p)
+            stored = dict(zip(_MATCHED, (e.task, e.seed, e.image_size, e.cameras, e.env_overrides_json)))
+            for k in _MATCHED:
+                if stored[k] != settings[k]:
+                    raise RecordError(
+                        f"{p}: recorded with {k}={stored[k]!r}, but this run asks for {k}={settings[k]!r}; "
+                        "record into another directory or repeat the original settings"
+                    )
+            episodes_lib.validate_episode(p, settings["cameras"], settings["image_size"])  # NaNs, a cut file
         except episodes_lib.EpisodeError as err:
             raise RecordError(f"{err}; delete it and --resume again") from None
-        stored = dict(zip(_MATCHED, (e.task, e.seed, e.image_size, e.cameras, e.env_overrides_json)))
-        for k in _MATCHED:
-            if stored[k] != settings[k]:
-                raise RecordError(
-                    f"{p}: recorded with {k}={stored[k]!r}, but this run asks for {k}={settings[k]!r}; "
-                    "record into another directory or repeat the original settings"
-                )
         next_attempt = max(next_attempt, e.attempt + 1)
     return len(paths), next_attempt
 
