@@ -51,3 +51,13 @@ def test_a_directory_of_other_software_is_only_read(tmp_path, recorder):
     config.data.episodes = 50
     train.record_missing(config)
     assert recorder == [] and config.data.episodes == 50  # asked for: train_and_evaluate refuses the shortfall
+
+
+def test_training_reads_the_first_episodes_asked_for(tmp_path):
+    from wavelet_jax.data import pipeline
+    from wavelet_jax.train.loop import loader_kwargs
+
+    config = tiny_config(write_dataset(tmp_path / "data"))
+    config.data.episodes = 3
+    infos = pipeline.select_episodes(config.data.dir, ("top",), "all", **loader_kwargs(config))
+    assert [i.name for i in infos] == [f"episode_{i}.hdf5" for i in range(3)]

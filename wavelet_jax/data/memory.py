@@ -30,6 +30,7 @@ def load_arrays(
     val_fraction: float = 0.2,
     split_seed: int = 0,
     image_size: tuple[int, int] | None = None,
+    episodes: int | None = None,
     max_bytes: int | None = None,
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
@@ -42,9 +43,8 @@ def load_arrays(
       int32 [E]: episode e's is ``background_unique[background_index[e]]``.
     Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
     """
-    infos = pipeline.select_episodes(
-        data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed, image_size=image_size
-    )
+    infos = pipeline.select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed,
+                                     image_size=image_size, episodes=episodes)
     E, Tm, C = len(infos), max(i.length for i in infos), len(cameras)
     H, W = infos[0].image_size
     nbytes = E * Tm * C * H * W * 3

@@ -77,11 +77,13 @@ def select_episodes(
     val_fraction: float = 0.2,
     split_seed: int = 0,
     image_size: tuple[int, int] | None = None,
+    episodes: int | None = None,
 ) -> list[ep.EpisodeInfo]:
-    """Validates every episode of ``data_dir`` and returns those of ``split`` ("train", "val", "all")."""
+    """Validates every episode of ``data_dir`` and returns those of ``split`` ("train", "val", "all") of
+    the first ``episodes`` (None: all) in numeric order."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    infos = ep.validate_dataset(data_dir, cameras, image_size)
+    infos = ep.validate_dataset(data_dir, cameras, image_size)[:episodes]
     if split == "all":
         return infos
     train, val = split_episodes(infos, val_fraction, split_seed)
@@ -287,12 +289,12 @@ def make_source(
     val_fraction: float = 0.2,
     split_seed: int = 0,
     image_size: tuple[int, int] | None = None,
+    episodes: int | None = None,
     max_open_files: int = 64,
 ) -> EpisodeSource:
     """The validated ``EpisodeSource`` of one split."""
-    infos = select_episodes(
-        data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed, image_size=image_size
-    )
+    infos = select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed,
+                            image_size=image_size, episodes=episodes)
     return EpisodeSource(infos, cameras, horizon, max_open_files)
 
 
@@ -307,6 +309,7 @@ def make_dataset(
     val_fraction: float = 0.2,
     split_seed: int = 0,
     image_size: tuple[int, int] | None = None,
+    episodes: int | None = None,
     num_workers: int = 0,
     read_threads: int = 2,
     prefetch_batches: int = 2,
@@ -326,6 +329,7 @@ def make_dataset(
         only on ``split_seed``) or "all" (like train, over every episode).
       val_fraction, split_seed: the episode split (see ``split_episodes``).
       image_size: expected (H, W); None takes the first episode's and requires all to match.
+      episodes: use the first N episodes (None: all; see ``select_episodes``).
       num_workers: worker processes (grain ``mp_prefetch``, spawned); 0 reads in this process.
       read_threads, prefetch_batches: threads and buffered batches per process.
       max_open_files: per-process cap on open hdf5 files.
@@ -337,7 +341,7 @@ def make_dataset(
         raise ValueError(f"num_workers must be >= 0, got {num_workers}")
     source = make_source(
         data_dir, cameras, horizon, split, val_fraction=val_fraction, split_seed=split_seed,
-        image_size=image_size, max_open_files=max_open_files,
+        image_size=image_size, episodes=episodes, max_open_files=max_open_files,
     )
     # The shuffled stream is over flat sample indices; a whole batch of indices is then read at once
     # straight into the batch arrays (one copy of each image instead of a read plus a stack).

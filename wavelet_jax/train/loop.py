@@ -65,9 +65,10 @@ def dataset_shortfall(config: ml_collections.ConfigDict) -> int:
 
 
 def loader_kwargs(config) -> dict:
-    """The episode split and image size every reader of a run's dataset must share with training."""
+    """The episodes (the first ``config.data.episodes``), split and image size every reader of a run's
+    dataset must share with training."""
     return dict(val_fraction=float(config.data.val_fraction), split_seed=int(config.data.split_seed),
-                image_size=tuple(config.image_size))
+                image_size=tuple(config.image_size), episodes=int(config.data.episodes))
 
 
 def _data_keys(seeds) -> jax.Array:
