@@ -121,7 +121,7 @@ def _try_steps(mngr: ocp.CheckpointManager, restore_fn, what: str):
             msg = f"{what} checkpoint step {step} in {mngr.directory} is unreadable ({type(e).__name__}: {e})"
             print(f"warning: {msg}; trying an older step", flush=True)
             errors.append(msg)
-    raise CheckpointError("; ".join(errors))
+    raise CheckpointError("; ".join(errors) + f"; no {what} step is readable: train in a new --workdir")
 
 
 def restore_latest(mngr: ocp.CheckpointManager, abstract_state, data_iter=None, check=None):
