@@ -1,4 +1,5 @@
-"""train.py records a dataset the config names but lacks (the recorder stood in by a fake module)."""
+"""train.py records a dataset the config names but lacks (the recorder stood in by a fake module), and
+never into a directory of episodes written by other software."""
 
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ def recorder(monkeypatch):
 def test_missing_episodes_are_recorded_before_training(tmp_path, recorder):
     import train
 
-    config = tiny_config(write_dataset(tmp_path / "data"))
+    config = tiny_config(write_dataset(tmp_path / "data", recorded=True))
     train.record_missing(config)
     assert recorder == []  # the dataset holds its episodes
     config.data.episodes = len(LENGTHS) + 3
@@ -80,3 +81,27 @@ def test_table_colors_from_the_command_line():
                             f"--config.env.table_color={arg}"], capture_output=True, text=True, cwd=REPO, timeout=120)
         assert p.returncode == 0, p.stderr
         assert p.stdout.strip() == want
+
+
+def test_a_directory_of_other_software_is_only_read(tmp_path, recorder):
+    import train
+
+    config = tiny_config(write_dataset(tmp_path / "data"))  # no recorder attribute: ACT's files, say
+    config.data.episodes, config.data.record_if_missing = 50, True
+    train.record_missing(config, episodes_given=False)
+    assert recorder == [] and config.data.episodes == len(LENGTHS)  # all of its episodes, none recorded
+    config.data.episodes = 50
+    train.record_missing(config)
+    assert recorder == [] and config.data.episodes == 50  # asked for: train_and_evaluate refuses the shortfall
+
+
+def test_training_reads_the_first_episodes_asked_for(tmp_path):
+    from wavelet_jax.data import pipeline
+    from wavelet_jax.train.loop import loader_kwargs
+
+    config = tiny_config(write_dataset(tmp_path / "data"))
+    config.data.episodes = 3
+    kw = loader_kwargs(config)
+    kw.pop("image_size")  # select_episodes takes the split and the episodes only
+    infos = pipeline.select_episodes(config.data.dir, ("top",), "all", **kw)
+    assert [i.name for i in infos] == [f"episode_{i}.hdf5" for i in range(3)]

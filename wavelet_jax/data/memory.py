@@ -22,7 +22,7 @@ from wavelet_jax.data import pipeline
 
 def load_arrays(data_dir: str | os.PathLike, cameras: Sequence[str], split: str = "train", *,
                 val_fraction: float = 0.2, split_seed: int = 0, image_size: tuple[int, int] | None = None,
-                max_bytes: int | None = None, progress: bool = True) -> dict[str, np.ndarray]:
+                episodes: int | None = None, max_bytes: int | None = None, progress: bool = True) -> dict[str, np.ndarray]:
     """Reads the episodes of ``split`` (the grain pipeline's split) into stacked arrays.
 
     E episodes, Tm the longest length, images at ``image_size`` (default the first episode's): images
@@ -30,7 +30,8 @@ def load_arrays(data_dir: str | os.PathLike, cameras: Sequence[str], split: str 
     lengths int32 [E], background_unique uint8 [U, C, H, W, 3] and background_index int32 [E].
     Raises ``MemoryError`` before reading if the images would exceed ``max_bytes``.
     """
-    infos = pipeline.select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed)
+    infos = pipeline.select_episodes(data_dir, cameras, split, val_fraction=val_fraction, split_seed=split_seed,
+                                     episodes=episodes)
     E, Tm, C = len(infos), max(i.length for i in infos), len(cameras)
     H, W = image_size or infos[0].image_size
     nbytes = E * Tm * C * H * W * 3
