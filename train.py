@@ -43,7 +43,7 @@ def record_missing(config, episodes_given: bool = True) -> None:
 
     data_dir = data_dir_of(config)
     if have := len(episodes.list_episodes(data_dir, require=False)):  # every episode, before any recording
-        episodes.validate_dataset(data_dir, tuple(config.cameras), tuple(config.image_size))
+        episodes.validate_dataset(data_dir, tuple(config.cameras))
     if not episodes.written_by_recorder(data_dir):
         if not episodes_given:
             config.data.episodes = have

@@ -414,6 +414,7 @@ def _validate_open(
 def validate_episode(
     path: str | os.PathLike,
     cameras: Sequence[str] | None = None,
+    *,
     episode_length: int | None = None,
 ) -> EpisodeInfo:
     """Checks one episode file; returns its ``EpisodeInfo`` or raises ``EpisodeError``.
@@ -433,6 +434,7 @@ def validate_episode(
 def validate_dataset(
     data_dir: str | os.PathLike,
     cameras: Sequence[str] | None = None,
+    *,
     episode_length: int | None = None,
 ) -> list[EpisodeInfo]:
     """Validates every episode of ``data_dir`` (numeric order) and their mutual consistency: all
@@ -441,7 +443,7 @@ def validate_dataset(
     """
     infos = []
     for path in list_episodes(data_dir):
-        info = validate_episode(path, cameras, episode_length)
+        info = validate_episode(path, cameras, episode_length=episode_length)
         if infos:
             ref = infos[0]
             for field in ("qpos_dim", "action_dim"):

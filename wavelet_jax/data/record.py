@@ -128,7 +128,7 @@ def _existing(out: Path, settings: dict) -> tuple[int, int]:
                         f"{p}: recorded with {k}={stored[k]!r}, but this run asks for {k}={settings[k]!r}; "
                         "record into another directory or repeat the original settings"
                     )
-            episodes_lib.validate_episode(p, settings["cameras"], settings["image_size"])  # NaNs, a cut file
+            episodes_lib.validate_episode(p, settings["cameras"])  # NaNs, a cut file
         except episodes_lib.EpisodeError as err:
             raise RecordError(f"{err}; delete it and --resume again") from None
         next_attempt = max(next_attempt, e.attempt + 1)
