@@ -6,6 +6,8 @@ Reads ``codebase_version`` "v2.1" (as lerobot 0.3.3 writes it) and "v3.0" (lerob
 data file and one video file per camera (layouts and feature mapping: docs/design.md, "LeRobot datasets"). Videos
 are written as H.264 (libx264) yuv444p, lossless (``-qp 0``), a keyframe every 2 frames, an encoding LeRobot's
 encoder offers (the RGB <-> YUV conversion moves pixel values by a level or two); statistics as LeRobot's.
+pyarrow and ffmpeg are imported by the functions that read or write LeRobot files, so training on hdf5
+episodes needs neither.
 """
 
 from __future__ import annotations
@@ -20,10 +22,7 @@ import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
-import imageio_ffmpeg
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from wavelet_jax.data import episodes as ep
@@ -56,6 +55,9 @@ def read_info(root: str | os.PathLike) -> dict:
 
 def _index(root: Path, info: dict, keys: Sequence[str]) -> list[tuple[int, int, Path, dict]]:
     """(episode_index, length, data file, video key -> (mp4, start in seconds)) per episode, in order."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     if info["codebase_version"] == "v2.1":
         rows = [json.loads(x) for x in (root / "meta/episodes.jsonl").read_text().splitlines() if x.strip()]
         fmt = [dict(episode_chunk=r["episode_index"] // info["chunks_size"], episode_index=r["episode_index"]) for r in rows]
@@ -73,6 +75,8 @@ def _index(root: Path, info: dict, keys: Sequence[str]) -> list[tuple[int, int, 
 
 def _decode(path: Path, start: float, n: int, shape, fps: float) -> np.ndarray:
     """n frames [n, H, W, 3] of an mp4 from ``start`` s (seeking half a frame early absorbs rounded timestamps)."""
+    import imageio_ffmpeg
+
     cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-ss", f"{max(0.0, start - 0.5 / fps):.6f}", "-i", str(path),
            "-frames:v", str(n), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"]
     r, size = subprocess.run(cmd, capture_output=True), int(np.prod(shape))
@@ -84,6 +88,9 @@ def _decode(path: Path, start: float, n: int, shape, fps: float) -> np.ndarray:
 def read_lerobot(root: str | os.PathLike, cameras: Sequence[str] | None = None) -> Iterator[ep.Episode]:
     """The episodes of a LeRobot v2.1 or v3.0 dataset in order, with ``cameras`` (default: all); ``attrs``
     hold ``control_hz`` (the dataset's fps) and ``lerobot_episode_index``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     feats = (info := read_info(root := Path(root)))["features"]
     cams = [k[len(IMAGES):] for k, f in feats.items() if k.startswith(IMAGES) and f["dtype"] == "video"]
     if not cams or not set(cameras or ()) <= set(cams):
@@ -133,6 +140,10 @@ def write_lerobot(episodes: Iterable[ep.Episode], out: str | os.PathLike, fps: f
                   progress: bool = True) -> Path:
     """Writes episodes (at least one; same cameras, sizes, dimensions) as a new LeRobot v3.0 dataset ``out``
     (written under a temporary name, then renamed); ``fps`` defaults to the episodes' ``control_hz``."""
+    import imageio_ffmpeg
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out}: exists; a LeRobot dataset is written into a new directory")
