@@ -203,9 +203,8 @@ def test_our_episodes_written_as_lerobot_read_back_the_same(tmp_path):
         a = ep.read_episode(p)
         for k in ("qpos", "qvel", "action"):
             np.testing.assert_array_equal(getattr(b, k), getattr(a, k))
-        for cam, x in a.images.items():  # lossless H.264 of the YUV planes; RGB <-> YUV rounds by <= 2
-            d = np.abs(b.images[cam].astype(int) - x)
-            assert d.max() <= 2 and d.mean() < 0.6, (cam, d.max(), d.mean())
+        for cam, x in a.images.items():  # lossless H.264 of the RGB frames: the same pixels
+            np.testing.assert_array_equal(b.images[cam], x)
     with pytest.raises(FileExistsError, match="exists"):
         lerobot.write_lerobot(back, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lerobot", "ours"]  # no temporary directory left

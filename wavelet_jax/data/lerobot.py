@@ -4,8 +4,8 @@
 
 Reads ``codebase_version`` "v2.1" (as lerobot 0.3.3 writes it) and "v3.0" (lerobot 0.4.4); writes v3.0 with one
 data file and one video file per camera (layouts and feature mapping: docs/design.md, "LeRobot datasets"). Videos
-are written as H.264 (libx264) yuv444p, lossless (``-qp 0``), a keyframe every 2 frames, an encoding LeRobot's
-encoder offers (the RGB <-> YUV conversion moves pixel values by a level or two); statistics as LeRobot's.
+are written as lossless H.264 of the RGB frames themselves (libx264rgb, rgb24, ``-qp 0``, a keyframe every 2
+frames), so they decode to the recorded pixels exactly; statistics as LeRobot's.
 pyarrow and ffmpeg are imported by the functions that read or write LeRobot files, so training on hdf5
 episodes needs neither.
 """
@@ -129,7 +129,7 @@ def _pooled(stats: list[dict]) -> dict:
 def _features(e: ep.Episode, fps: int) -> dict:
     H, W = next(iter(e.images.values())).shape[1:3]
     video = {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"], "info": {
-        "video.height": H, "video.width": W, "video.codec": "h264", "video.pix_fmt": "yuv444p",
+        "video.height": H, "video.width": W, "video.codec": "h264", "video.pix_fmt": "rgb24",
         "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False}}
     vec = {k: {"dtype": "float32", "shape": [x.shape[1]], "names": None} for k, x in ((STATE, e.qpos), (VELOCITY, e.qvel), (ACTION, e.action))}
     return vec | {IMAGES + c: video for c in sorted(e.images)} | {k: {"dtype": d, "shape": [1], "names": None} for k, d in (
@@ -171,11 +171,11 @@ def write_lerobot(episodes: Iterable[ep.Episode], out: str | os.PathLike, fps: f
                         | {f"videos/{IMAGES}{c}/{k}": v for c in e.images for k, v in video.items()}
                         | {f"stats/{k}/{s}": v for k, st in stats[-1].items() for s, v in st.items()})
             for c, x in e.images.items():
-                if c not in videos:  # lossless H.264 yuv444p of the RGB frames sent to ffmpeg's stdin
+                if c not in videos:  # lossless H.264 of the RGB frames sent to ffmpeg's stdin
                     (path := tmp / V30_PATHS[1].format(video_key=IMAGES + c, **file0)).parent.mkdir(parents=True)
                     videos[c] = subprocess.Popen(
                         [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s",
-                         f"{x.shape[2]}x{x.shape[1]}", "-r", str(fps), "-i", "-", "-c:v", "libx264", "-pix_fmt", "yuv444p",
+                         f"{x.shape[2]}x{x.shape[1]}", "-r", str(fps), "-i", "-", "-c:v", "libx264rgb", "-pix_fmt", "rgb24",
                          "-qp", "0", "-g", "2", str(path)], stdin=subprocess.PIPE, stderr=subprocess.PIPE)
                 videos[c].stdin.write(np.ascontiguousarray(x).tobytes())
             total += T
