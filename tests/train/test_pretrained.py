@@ -119,6 +119,7 @@ def test_train_py_with_pretrained_files(tmp_path):
 
     _write_file(tmp_path / "wide.safetensors", "resnet18", width=16)
     run = _train_py(f"smoke,pretrained.resnet18={tmp_path / 'wide.safetensors'},data.dir={tmp_path / 'none'}", tmp_path / "never")
-    assert run.returncode == 1
+    assert run.returncode == 2, run.stderr  # a project error: one line on stderr
+    assert run.stderr.startswith("error: ") and len(run.stderr.strip().splitlines()) == 1, run.stderr
     assert "key 'bn1.bias' has shape (16,), expected (8,)" in run.stderr
     assert not (tmp_path / "none").exists() and not (tmp_path / "never").exists()
