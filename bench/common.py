@@ -122,19 +122,14 @@ def seed_stacked_train_setup(config, num_seeds: int, batch: int, backgrounds: in
     from wavelet_jax.data.stats import NormStats
     from wavelet_jax.policies import build_policy, zeros_batch
     from wavelet_jax.models.xla import compile_options
-    from wavelet_jax.train.state import create_train_state, make_optimizer, make_train_step
+    from wavelet_jax.train.state import create_train_state, host_device, make_optimizer, make_train_step
 
     stats = NormStats(*(f(14, np.float32) for f in (np.zeros, np.ones, np.zeros, np.ones)))
     pdef = build_policy(config)
     example = zeros_batch(config, 1)
     abstract = jax.eval_shape(pdef.init, jax.random.key(0), example)
     tx = make_optimizer(config, pdef.trainable(abstract), abstract["params"])
-    # Initialised on the host's CPU backend: the values are random either way, and on a GPU the
-    # init program's own compile (its convolutions autotuned at batch 1) would take minutes.
-    try:
-        host = jax.devices("cpu")[0]
-    except RuntimeError:  # JAX_PLATFORMS without the CPU: the default device does it
-        host = None
+    host = host_device()  # on the host's CPU backend, as train.py's loop makes initial states
     init = jax.jit(lambda s: create_train_state(pdef, tx, s, example),
                    compiler_options=compile_options(host.platform if host else None))
     with jax.default_device(host):

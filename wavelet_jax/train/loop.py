@@ -37,8 +37,8 @@ from wavelet_jax.train.config import ConfigError, check_config, config_fingerpri
 from wavelet_jax.train.metrics import MetricsWriter
 from wavelet_jax.train.pretrained import load_pretrained
 from wavelet_jax.train.sharding import make_layout, over_seeds, over_seeds_eval
-from wavelet_jax.train.state import (create_train_state, make_eval_step, make_optimizer, make_train_step, metrics_ring,
-                                      update_best, with_metrics_ring)
+from wavelet_jax.train.state import (create_train_state, host_device, make_eval_step, make_optimizer, make_train_step,
+                                      metrics_ring, update_best, with_metrics_ring)
 
 __all__ = ["train_and_evaluate", "NonFiniteLossError", "ConfigError", "data_dir_of", "dataset_shortfall",
            "loader_kwargs", "write_config", "check_workdir"]
@@ -262,9 +262,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                                   abstract_state)
 
     def fresh_state():
-        # One seed at a time: a seed's initial state does not depend on how many seeds the run has.
-        init_jit = jax.jit(init_one, compiler_options=compile_options())
-        states = [jax.device_get(init_jit(jnp.int32(s))) for s in seeds]
+        # One seed at a time on the host: a seed's initial state does not depend on how many seeds
+        # the run has, nor on the accelerator.
+        host = host_device()
+        init_jit = jax.jit(init_one, compiler_options=compile_options(host.platform if host else None))
+        with jax.default_device(host):
+            states = [jax.device_get(init_jit(jnp.int32(s))) for s in seeds]
         stacked = jax.tree.map(lambda *xs: np.stack(xs), *states)
         return jax.device_put(stacked, state_sharding)
 

@@ -19,7 +19,7 @@ from wavelet_jax.flat import FlatLayout, FlatParams
 from wavelet_jax.policies import PolicyDef
 
 __all__ = ["TrainState", "adamw_from_config", "make_optimizer", "create_train_state", "normalize_batch",
-           "make_train_step", "with_metrics_ring", "metrics_ring", "make_eval_step", "update_best"]
+           "make_train_step", "with_metrics_ring", "metrics_ring", "make_eval_step", "update_best", "host_device"]
 
 
 @flax.struct.dataclass
@@ -82,6 +82,16 @@ def make_optimizer(config: ml_collections.ConfigDict, trainable, params) -> opta
         return jnp.where(keep, updates, 0.0), state
 
     return optax.GradientTransformation(tx.init, update)
+
+
+def host_device():
+    """The CPU device initial states are made on (a GPU would first compile the init program, the
+    model's forward pass with its convolutions autotuned, for minutes); None where JAX runs without
+    its CPU backend (``JAX_PLATFORMS``), so that the default device does it."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
 
 
 def create_train_state(pdef: PolicyDef, tx: optax.GradientTransformation, seed, example_batch, variables=None) -> TrainState:
