@@ -519,3 +519,12 @@ def test_missing_video_encoder_keeps_the_table(tmp_path, monkeypatch):
     saved = json.loads((tmp_path / "out" / "eval.json").read_text())
     assert saved["table"] == json.loads(json.dumps(table)) and "video_error" in saved
     assert not list((tmp_path / "out" / "videos").glob("*.mp4"))
+
+
+def test_scripted_eval_json_names_its_table_colour(tmp_path):
+    """``evaluate.py --policy scripted --table_color C`` records C in eval.json (physics only, 2 steps)."""
+    from wavelet_jax.evaluation.evaluate import evaluate_scripted
+
+    evaluate_scripted("transfer_cube", episodes=1, cameras=(), table_color="black", episode_length=2,
+                      out=tmp_path / "eval", progress=False)
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["table_color"] == "black"
