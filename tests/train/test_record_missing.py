@@ -97,11 +97,9 @@ def test_a_directory_of_other_software_is_only_read(tmp_path, recorder):
 
 def test_training_reads_the_first_episodes_asked_for(tmp_path):
     from wavelet_jax.data import pipeline
-    from wavelet_jax.train.loop import loader_kwargs
+    from wavelet_jax.train.loop import episode_kwargs
 
     config = tiny_config(write_dataset(tmp_path / "data"))
     config.data.episodes = 3
-    kw = loader_kwargs(config)
-    kw.pop("image_size")  # select_episodes takes the split and the episodes only
-    infos = pipeline.select_episodes(config.data.dir, ("top",), "all", **kw)
+    infos = pipeline.select_episodes(config.data.dir, ("top",), "all", **episode_kwargs(config))
     assert [i.name for i in infos] == [f"episode_{i}.hdf5" for i in range(3)]

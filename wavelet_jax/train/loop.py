@@ -41,7 +41,7 @@ from wavelet_jax.train.state import (create_train_state, host_device, make_eval_
                                       metrics_ring, update_best, with_metrics_ring)
 
 __all__ = ["train_and_evaluate", "NonFiniteLossError", "ConfigError", "data_dir_of", "dataset_shortfall",
-           "loader_kwargs", "write_config", "check_workdir"]
+           "episode_kwargs", "loader_kwargs", "write_config", "check_workdir"]
 
 log = logging.getLogger(__name__)
 
@@ -83,11 +83,16 @@ def dataset_shortfall(config: ml_collections.ConfigDict) -> int:
     return max(0, int(config.data.episodes) - have)
 
 
-def loader_kwargs(config) -> dict:
-    """The episodes (the first ``config.data.episodes``), split and image size every reader of a run's
-    dataset must share with training."""
+def episode_kwargs(config) -> dict:
+    """The episodes (the first ``config.data.episodes``) and their split, as ``pipeline.select_episodes``
+    takes them: what every reader of a run's dataset must share with training."""
     return dict(val_fraction=float(config.data.val_fraction), split_seed=int(config.data.split_seed),
-                image_size=tuple(config.image_size), episodes=int(config.data.episodes))
+                episodes=int(config.data.episodes))
+
+
+def loader_kwargs(config) -> dict:
+    """``episode_kwargs`` and the image size, as the loaders (grain, device arrays) take them."""
+    return dict(episode_kwargs(config), image_size=tuple(config.image_size))
 
 
 def _data_keys(seeds) -> jax.Array:
@@ -235,9 +240,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     # Where a command's time goes (summary.json "timing_s").
     timing = {"data_s": time.time() - t_start}
-    kw = loader_kwargs(config)
-    kw.pop("image_size")  # the split and the episodes only
-    train_paths = [i.path for i in pipeline.select_episodes(data_dir, cameras, "train", **kw)]
+    train_paths = [i.path for i in pipeline.select_episodes(data_dir, cameras, "train", **episode_kwargs(config))]
     stats = load_or_compute_stats(data_dir, train_paths) if ours else compute_stats(train_paths)
 
     example = zeros_batch(config, 1)
