@@ -1,16 +1,12 @@
 """From nothing to the paper's simulation table: record, train seed-parallel, evaluate, tabulate.
 
-    # one GPU, Wavelet Policy and ACT on the same demonstrations (bfloat16), one method per command;
-    # the same command again resumes, and reuses the compiled programs from the compilation cache
-    python -m bench.reproduce --tasks transfer_cube --methods wavelet --seeds 3 \\
-        --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
-    python -m bench.reproduce --tasks transfer_cube --methods act --seeds 3 \\
-        --image 120x160 --steps 8000 --max-train-seconds 400 --out runs/reproduce
-    # or both tasks and both methods at once, four processes on one GPU: their compiles (host work)
-    # overlap one another and the others' training; a policy's second run starts once its first has
-    # compiled, and takes its autotuning from the compilation cache
-    python -m bench.reproduce --tasks transfer_cube,insertion --methods wavelet,act --jobs 4 --seeds 3 \\
-        --image 120x160 --steps 10000 --max-train-seconds 720 --record-batch 100 --out runs/reproduce
+    # one GPU: three tasks, both methods on the same demonstrations (bfloat16), six processes on
+    # one GPU (their compiles, host work, overlap the others' training); the success of the
+    # best-validation parameters every 5000 steps gives the equal-step learning curves; the same
+    # command again resumes from the checkpoints
+    python -m bench.reproduce --tasks insertion,transfer_plus,stack_two_blocks --methods wavelet,act \
+        --seeds 3 --image 120x160 --steps 20000 --eval-every 5000 --jobs 6 --record-batch 100 \
+        --video 0 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python -m bench.reproduce --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
 
@@ -84,7 +80,7 @@ def run_config(task: str, method: str, args):
     c.data.dir = str(Path(args.out) / "data" / task)
     c.data.record_batch = args.record_batch
     c.data.loader = args.loader
-    c.eval.every = 0
+    c.eval.every = args.eval_every
     c.max_train_seconds = train_budget(args)
     c.eval.episodes = args.eval_episodes
     c.eval.batch_size = min(args.eval_batch, args.eval_episodes)
@@ -135,6 +131,18 @@ def markdown(results: dict) -> str:
                     f"| {task} | {method} | {r['seeds']} | {r['steps']} | {name} | "
                     f"{st['mean']:.1f} +- {st['std']:.1f} | {p} |"
                 )
+    curves = [(task, method, r["curve"]) for task, per_method in results["tasks"].items()
+              for method, r in per_method.items() if isinstance(r, dict) and r.get("curve")]
+    if curves:
+        lines += ["", "Success of the best-validation parameters during training (--eval-every; the last "
+                  "stage, mean +- std over seeds):", "", "| task | method | step | best-validation steps | last stage |",
+                  "|---|---|---|---|---|"]
+        for task, method, curve in curves:
+            for point in curve:
+                last = list(point["stages"].values())[-1] if point["stages"] else []
+                mean = sum(last) / len(last) if last else float("nan")
+                std = (sum((x - mean) ** 2 for x in last) / len(last)) ** 0.5 if last else float("nan")
+                lines.append(f"| {task} | {method} | {point['step']} | {point['params_step']} | {mean:.1f} +- {std:.1f} |")
     cmds = results.get("commands") or []
     if cmds:
         lines += ["", "Commands run on this directory (with --jobs > 1 the phases of different runs overlap, "
@@ -189,50 +197,6 @@ def record_task(task: str, c0, args) -> dict:
     return {"task": task, "record_s": time.time() - t0, "success_rate": rec.get("success_rate")}
 
 
-class EvalPrecompiler:
-    """Compiles a run's evaluation rollout during its training, in a background thread, so that the
-    evaluation after training loads it from JAX's persistent compilation cache instead of compiling
-    it then. It waits for the checkpoint the evaluation reads (``best``: the first validation) and
-    never fails the run: an error is reported and the evaluation compiles as it would have."""
-
-    def __init__(self, workdir: Path, args, poll_s: float = 10.0):
-        import threading
-
-        self.workdir, self.args, self.poll_s = workdir, args, poll_s
-        self.stop = threading.Event()
-        self.seconds: float | None = None
-        self.error: str | None = None
-        self.thread = threading.Thread(target=self._run, name="eval-precompile", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        from wavelet_jax.evaluation.evaluate import EvaluationError, precompile_workdir
-
-        while not self.stop.is_set():
-            t0 = time.time()
-            try:
-                precompile_workdir(self.workdir, episodes=self.args.eval_episodes, checkpoint=self.args.checkpoint,
-                                   batch_size=min(self.args.eval_batch, self.args.eval_episodes), video=self.args.video)
-            except EvaluationError:  # no such checkpoint yet (or one replaced while it was read)
-                self.stop.wait(self.poll_s)
-                continue
-            except Exception as e:  # noqa: BLE001 -- reported; the evaluation compiles as without it
-                self.error = f"{type(e).__name__}: {e}"
-                print(f"{self.workdir.name}: compiling the evaluation during training failed ({self.error}); "
-                      "the evaluation compiles it afterwards", flush=True)
-                return
-            self.seconds = time.time() - t0
-            print(f"{self.workdir.name}: evaluation rollout compiled during training in {self.seconds:.0f} s",
-                  flush=True)
-            return
-
-    def finish(self) -> dict:
-        """Stops waiting for a checkpoint; lets a compile in flight end (sooner than compiling anew)."""
-        self.stop.set()
-        self.thread.join()
-        return {"seconds": self.seconds, "error": self.error}
-
-
 def run_method(task: str, method: str, c, args, on_first_step=None, before_first_step=None) -> dict:
     """Trains (or resumes) all seeds of one (task, method) and evaluates each seed."""
     from wavelet_jax.evaluation.evaluate import evaluate_workdir
@@ -242,15 +206,8 @@ def run_method(task: str, method: str, c, args, on_first_step=None, before_first
     wd = Path(args.out) / "runs" / f"{task}_{method}"
     t0 = time.time()
     c.max_train_seconds = train_budget(args, t0)  # what is left of the deadline now
-    pre = EvalPrecompiler(wd, args) if getattr(args, "precompile_eval", False) else None
-    try:
-        summary = train_and_evaluate(c, wd, on_first_step=on_first_step, before_first_step=before_first_step,
-                                     make_evaluator=TrainingEvaluator)
-    except BaseException:
-        if pre is not None:
-            pre.stop.set()  # the error first; a compile in flight ends with the process
-        raise
-    precompiled = pre.finish() if pre is not None else None
+    summary = train_and_evaluate(c, wd, on_first_step=on_first_step, before_first_step=before_first_step,
+                                 make_evaluator=TrainingEvaluator)
     train_s = time.time() - t0
     t0 = time.time()
     ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
@@ -260,9 +217,18 @@ def run_method(task: str, method: str, c, args, on_first_step=None, before_first
         "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],
         "checkpoint_step": ev.get("step"), "stages": ev["table"]["stages"],
         "train_timing_s": summary.get("timing_s"), "eval_seed_wall_time_s": ev.get("seed_wall_time_s"),
-        "eval_precompile": precompiled, "workdir": str(wd),
+        "curve": learning_curve(wd / "metrics.jsonl"), "workdir": str(wd),
     }
     return {"task": task, "method": method, "entry": entry, "train_s": train_s, "eval_s": time.time() - t0}
+
+
+def learning_curve(path: Path) -> list[dict]:
+    """The ``--eval-every`` rows of a run's metrics.jsonl, in step order: ``{"step", "params_step"
+    (per seed: the best-validation step whose parameters ran), "stages": {name: per-seed %}}``."""
+    rows = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+    return [{"step": r["step"], "params_step": r.get("params_step"),
+             "stages": {k[len("success_"):]: v for k, v in r.items() if k.startswith("success_")}}
+            for r in rows if r.get("split") == "eval"]
 
 
 def merge_part(results: dict, part: dict) -> None:
@@ -433,6 +399,10 @@ def main(argv=None) -> int:
     p.add_argument("--eval-batch", type=int, default=100, help="test episodes simulated at once")
     p.add_argument("--video", type=int, default=2, help="test episodes of the first seed written to MP4 (0: none)")
     p.add_argument("--checkpoint", default="best", help="checkpoint evaluated: best | latest | STEP")
+    p.add_argument("--eval-every", type=int, default=0, metavar="N",
+                   help="also evaluate during training, every N steps (0: only at the end): the best-validation "
+                        "parameters so far, on the same --eval-episodes test episodes; the learning curve of "
+                        "equal-step comparisons, from one run")
     p.add_argument("--loader", choices=("device", "grain"), default="device")
     p.add_argument("--max-train-seconds", type=float, default=0.0,
                    help="wall-clock budget of each training run in this command, from the start of its "
@@ -452,14 +422,11 @@ def main(argv=None) -> int:
                         "the accelerator busy. The demonstrations are recorded first, one process per "
                         "task; each process logs to <out>/logs/. 1: everything in this process, in order")
     p.add_argument("--compilation-cache", default=None, metavar="DIR",
-                   help="JAX's persistent compilation cache, which on a GPU also keeps XLA's autotuning "
-                        "results: a resumed command and the later runs of one policy skip those compiles "
-                        "(default: $JAX_COMPILATION_CACHE_DIR, else <out>/jax_cache; 'none': off)")
-    p.add_argument("--precompile-eval", choices=("auto", "on", "off"), default="auto",
-                   help="compile each run's evaluation rollout during its training (a background "
-                        "thread, once the evaluated checkpoint exists), so the evaluation loads it from "
-                        "the compilation cache; auto: on where the cache is on and the device is not a "
-                        "CPU (on a 2-core CPU the two compiles would slow each other)")
+                   help="JAX's persistent compilation cache, on CPUs only: a resumed command and the later runs "
+                        "of one policy skip their compiles (default: $JAX_COMPILATION_CACHE_DIR, else "
+                        "<out>/jax_cache; 'none': off). On a GPU it is off: there a train step read back from "
+                        "the cache fails its first run (CUDNN_STATUS_EXECUTION_FAILED while XLA records its "
+                        "cuDNN convolutions into a CUDA graph; jax 0.11.2, H100)")
     p.add_argument("--smoke", action="store_true", help="tiny models and short episodes (a CPU check)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="further config overrides for every run, e.g. --set optim.lr=3e-4")
@@ -474,6 +441,8 @@ def main(argv=None) -> int:
     for name in ("seeds", "episodes", "eval_episodes", "eval_batch", "record_batch", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.eval_every < 0:
+        p.error(f"--eval-every must be >= 0, got {args.eval_every}")
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")
     base_env = dict(os.environ)
@@ -496,21 +465,20 @@ def main(argv=None) -> int:
     for c in configs.values():
         check_config(c)  # every config error before any work
     out.mkdir(parents=True, exist_ok=True)
+    import jax
+
     cache = args.compilation_cache or os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(out / "jax_cache")
+    if jax.default_backend() == "gpu":
+        if args.compilation_cache not in (None, "none"):
+            p.error("--compilation-cache: the persistent compilation cache is off on GPUs (see --help)")
+        cache = "none"
     if cache == "none":
         base_env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        jax.config.update("jax_enable_compilation_cache", False)  # also where the variable was set
     else:
-        import jax
-
         base_env["JAX_COMPILATION_CACHE_DIR"] = cache  # the children's
         jax.config.update("jax_compilation_cache_dir", cache)  # this process's (jax read the variable at import)
-    if args.precompile_eval == "auto":
-        import jax
-
-        args.precompile_eval = "on" if cache != "none" and jax.default_backend() != "cpu" else "off"
-    elif args.precompile_eval == "on" and cache == "none":
-        p.error("--precompile-eval on needs the compilation cache (--compilation-cache is 'none')")
-    args.precompile_eval = args.precompile_eval == "on"
+    args.cached = cache != "none"
     previous = {}
     if (out / "reproduce.json").exists():
         previous = json.loads((out / "reproduce.json").read_text())
@@ -552,7 +520,8 @@ def main(argv=None) -> int:
     specs = [dict(name=f"record_{t}", phase="record", task=t, args=spec_args) for t in args.tasks]
     failed = run_jobs(specs, args.jobs, out, done, env=env)
     recorded = [t for t in args.tasks if f"record_{t}" not in failed]
-    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, group=m, args=spec_args)
+    # Runs of one policy wait for its first run's first step only where the cache gives them its compile.
+    specs = [dict(name=f"{t}_{m}", phase="run", task=t, method=m, group=m if args.cached else None, args=spec_args)
              for t in recorded for m in args.methods]
     failed += run_jobs(specs, args.jobs, out, done, env=env)
     command["wall_s"] = time.time() - t_command

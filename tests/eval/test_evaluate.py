@@ -268,82 +268,6 @@ def test_execution_override_reaches_the_rollout(smoke_workdir, monkeypatch):
     assert seen[-1] == harness.Execution(mode="ensemble", k=0.01)
 
 
-def test_precompile_lowers_the_program_the_evaluation_runs(smoke_workdir, monkeypatch):
-    """``precompile_workdir`` compiles the very program ``evaluate_workdir`` then calls (the same
-    lowered module, hence the same persistent-cache key), for the same arguments; nothing runs."""
-    from wavelet_jax.evaluation import evaluate as ev
-
-    texts = []
-
-    class Stop(Exception):
-        pass
-
-    class Spy:
-        def __init__(self, jitted):
-            self.jitted = jitted
-
-        def lower(self, *args):
-            texts.append(("lower", self.jitted.lower(*args).as_text()))
-            return type("Lowered", (), {"compile": lambda self: "compiled"})()
-
-        def __call__(self, *args):
-            texts.append(("call", self.jitted.lower(*args).as_text()))
-            raise Stop
-
-    real = ev.make_rollout
-    monkeypatch.setattr(ev, "make_rollout", lambda *a, **k: Spy(real(*a, **k)))
-    kw = dict(episodes=5, checkpoint="latest", batch_size=3, video=1)
-    assert ev.precompile_workdir(smoke_workdir, **kw) == "compiled"
-    with pytest.raises(Stop):
-        evaluate_workdir(smoke_workdir, progress=False, **kw)
-    assert [k for k, _ in texts] == ["lower", "call"]
-    assert texts[0][1] == texts[1][1]
-    with pytest.raises(EvaluationError, match="--episodes must be >= 1"):
-        ev.precompile_workdir(smoke_workdir, episodes=0)
-
-
-def test_reproduce_precompiler_waits_for_the_checkpoint_and_never_fails_the_run(tmp_path, monkeypatch, capsys):
-    """bench/reproduce.py's EvalPrecompiler retries while the evaluated checkpoint is missing,
-    stops waiting when training ends, and reports (does not raise) any other error."""
-    from argparse import Namespace
-
-    from bench import reproduce
-    from wavelet_jax.evaluation import evaluate as ev
-
-    args = Namespace(eval_episodes=4, eval_batch=8, checkpoint="best", video=0)
-    calls = []
-    ready = tmp_path / "ready"
-
-    def fake(workdir, **kw):
-        missing = not ready.exists()  # decided before the call is counted: the loop below waits on the count
-        calls.append(kw)
-        if missing:
-            raise EvaluationError("no best checkpoint yet")
-        return "compiled"
-
-    monkeypatch.setattr(ev, "precompile_workdir", fake)
-    pre = reproduce.EvalPrecompiler(tmp_path, args, poll_s=0.01)
-    while len(calls) < 3:
-        time.sleep(0.01)
-    ready.touch()
-    pre.thread.join(5.0)
-    out = pre.finish()
-    assert out["error"] is None and out["seconds"] is not None and len(calls) >= 4
-    assert calls[0] == dict(episodes=4, checkpoint="best", batch_size=4, video=0)
-    ready.unlink()
-    pre = reproduce.EvalPrecompiler(tmp_path, args, poll_s=0.01)  # training ends first
-    assert pre.finish() == {"seconds": None, "error": None}
-
-    def broken(workdir, **kw):
-        raise RuntimeError("out of memory")
-
-    monkeypatch.setattr(ev, "precompile_workdir", broken)
-    pre = reproduce.EvalPrecompiler(tmp_path, args, poll_s=0.01)
-    pre.thread.join(5.0)  # it ends by itself, at the first error
-    assert pre.finish() == {"seconds": None, "error": "RuntimeError: out of memory"}
-    assert "the evaluation compiles it afterwards" in capsys.readouterr().out
-
-
 def test_parse_occlusion_accepts_good_ranges():
     assert parse_occlusion("0.06:0.10") == (0.06, 0.10)
     assert parse_occlusion("0.05") == (0.05, 0.05)
@@ -395,14 +319,14 @@ def test_reproduce_settings_and_bad_overrides(tmp_path, capsys):
 
     args = argparse.Namespace(smoke=True, image=(48, 64), seeds=3, seed=5, dtype="bfloat16",
                               steps=100, episodes=4, out=str(tmp_path), record_batch=4, loader="device",
-                              max_train_seconds=60.0, train_deadline=0.0, eval_episodes=7, eval_batch=100,
+                              max_train_seconds=60.0, train_deadline=0.0, eval_episodes=7, eval_batch=100, eval_every=50,
                               set=["optim.lr=3e-4", "data.loader=grain"])
     for method, policy in (("wavelet", "wavelet"), ("act", "act")):
         c = reproduce.run_config("insertion", method, args)
         assert (c.policy, tuple(c.image_size), c.num_seeds, c.seed) == (policy, (48, 64), 3, 5)
         assert (c.model.dtype, c.num_steps, c.optim.lr, c.eval.batch_size) == ("bfloat16", 100, 3e-4, 7)
         assert c.data.loader == "grain"  # --set wins over the flags
-        assert c.max_train_seconds == 60.0
+        assert c.max_train_seconds == 60.0 and c.eval.every == 50
         assert c.data.dir == str(tmp_path / "data" / "insertion") and c.val_every <= 20
     # --train-until: each run's budget is what is left of the deadline when it starts
     args.train_deadline = 1000.0

@@ -178,17 +178,12 @@ def test_finetune_variant_and_method_labels():
     assert labels == ["Wavelet Policy", "ACT", "w/o WT", "w/o SE2MD"]
 
 
-def test_success_from_the_loopseval_row(tmp_path):
-    rows = [
-        {"step": 6, "split": "val", "l1": [0.3, 0.2]},
-        {"step": 6, "split": "eval", "success_lift": [50.0, 75.0], "success_stack": [25.0, 50.0], "success_finish": [0.0, 25.0]},
-    ]
-    path = tmp_path / "metrics.jsonl"
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    row = finetune.eval_row(path, 6)
+def test_success_entry_takes_the_last_stage_as_task_completion():
+    row = {"step": 6, "split": "eval", "success_lift": [50.0, 75.0], "success_stack": [25.0, 50.0],
+           "success_finish": [0.0, 25.0]}
     entry = finetune.success_entry(row, "loop")
     assert entry["final_success"] == [0.0, 25.0] and list(entry["success"]) == ["lift", "stack", "finish"]
-    assert finetune.eval_row(path, 3) is None
+    assert finetune.success_entry({"step": 6}, "x")["success"] is None
 
 
 # --------------------------------------------------------------------------------------------------

@@ -144,6 +144,34 @@ def test_time_limit_stops_and_the_next_command_resumes(run_s2, data_dir, tmp_pat
         np.testing.assert_array_equal(a, b)
 
 
+def test_eval_rows_run_the_best_validation_parameters(data_dir, tmp_path):
+    # config.eval.every: the rollouts run the parameters the run would pick at that step (the best
+    # validation so far, as the best/ checkpoint holds them), and the row names their step per seed;
+    # bench/reproduce.py's learning curve reads those rows.
+    from bench.reproduce import learning_curve
+
+    seen = []
+
+    def make_evaluator(config, pdef, stats):
+        def evaluate(variables):
+            seen.append(jax.tree.map(np.asarray, variables["params"]))
+            return {"success_Lift": np.array([10.0, 20.0]), "success_Transfer": np.array([0.0, 5.0])}
+        return evaluate
+
+    wd = tmp_path / "run"
+    summary = train_and_evaluate(tiny_config(data_dir, num_seeds=2, **{"eval.every": 6}), wd,
+                                 make_evaluator=make_evaluator)
+    assert len(seen) == 2  # steps 6 and 12
+    best = load_policy(wd, "best").variables["params"]
+    for a, b in zip(_leaves(seen[-1]), _leaves(best)):
+        np.testing.assert_array_equal(a, b)
+    rows = [r for r in _metrics(wd) if r["split"] == "eval"]
+    assert [r["step"] for r in rows] == [6, 12] and rows[-1]["params_step"] == summary["best_step"]
+    curve = learning_curve(wd / "metrics.jsonl")
+    assert [p["step"] for p in curve] == [6, 12]
+    assert curve[-1]["stages"] == {"Lift": [10.0, 20.0], "Transfer": [0.0, 5.0]}
+
+
 def test_seeds_differ(run_s2):
     p = final_params(run_s2[0])
     a, b = _leaves(jax.tree.map(lambda x: x[0], p)), _leaves(jax.tree.map(lambda x: x[1], p))

@@ -28,7 +28,7 @@ from wavelet_jax.evaluation import report
 from wavelet_jax.evaluation.harness import (Execution, PolicyController, episode_keys, execution_of, make_env,
                                             make_rollout, run_episodes)
 
-__all__ = ["EvaluationError", "evaluate_workdir", "precompile_workdir", "evaluate_scripted", "sweep",
+__all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep",
            "parse_occlusion", "parse_execution", "execution_tag"]
 
 
@@ -194,18 +194,6 @@ def evaluate_workdir(
     out = Path(out)
     return write_outputs(out, title, table, extra, frames, curves, env.stage_names,
                           fps=int(round(1.0 / env.control_dt)))
-
-
-def precompile_workdir(workdir: str | os.PathLike, *, episodes: int = 100, checkpoint: str | int = "best",
-                       video: int = 0, batch_size: int | None = None, **kwargs):
-    """Compiles, without running it, the rollout that ``evaluate_workdir`` with the same arguments
-    will run (with JAX's persistent compilation cache on, the evaluation then loads it from there);
-    returns the compiled program. The workdir needs a ``checkpoint`` to read."""
-    # All the seeds, as the evaluation loads them: seed 0's parameters are the same slice of the
-    # same arrays, so the program and its cache key are the same.
-    p = _prepare(workdir, episodes=episodes, checkpoint=checkpoint, video=video, batch_size=batch_size, **kwargs)
-    keys = episode_keys(p["eval_seed"], p["batch_size"])
-    return p["rollout"].lower(p["pol"].seed_variables(0), keys).compile()
 
 
 def _prepare(workdir, *, episodes, seeds="all", checkpoint="best", table_color=None, wpm_occlusion=None, video=0,

@@ -431,13 +431,6 @@ class FineTuning:
         """The success entry ({"success": {stage: [S]} | None, "final_success": [S] | None,
         "success_source": str}) without running rollouts, or None when they must run."""
         none = lambda why: {"success": None, "final_success": None, "success_source": why}  # noqa: E731
-        if int(self.config.eval.every) > 0:
-            # The loop evaluated the last step already (its rollouts run at the last step too);
-            # only process 0 writes metrics.jsonl, and only process 0 writes finetune.json.
-            row = eval_row(self.workdir / "metrics.jsonl", step) if jax.process_index() == 0 else None
-            if row is not None:
-                return success_entry(row, f"rollout evaluation of the training loop at step {step} (config.eval.every)")
-            return none(f"no eval row of step {step} in metrics.jsonl (config.eval.every > 0)")
         if old.get("step") == step and old.get("final_success") is not None:
             return {k: old[k] for k in ("success", "final_success", "success_source")}
         if not self.eval_at_end:
@@ -459,18 +452,6 @@ class FineTuning:
         return success_entry({k: np.asarray(v).tolist() for k, v in res.items()},
                              f"{self.config.eval.episodes} rollouts per seed of the final parameters after training "
                              "(config.finetune.eval_at_end)")
-
-
-def eval_row(path: Path, step: int) -> dict | None:
-    """The last ``eval`` row of ``step`` in a metrics.jsonl (None if there is none)."""
-    found = None
-    for line in path.read_text().splitlines() if path.exists() else ():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        found = r if r.get("split") == "eval" and r.get("step") == step else found
-    return found
 
 
 def success_entry(row: Mapping[str, Any], source: str) -> dict:

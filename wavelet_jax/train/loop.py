@@ -498,7 +498,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if do_eval:
                 if evaluator is None:
                     evaluator = make_evaluator(config, pdef, stats)
-                writer.write(step, "eval", evaluator(pdef.variables(state.params.tree(), state.consts)))
+                # The parameters the run would pick now (the paper's protocol): the best validation so far.
+                row = evaluator(pdef.variables(state.best_params.tree(), state.consts))
+                writer.write(step, "eval", {**row, "params_step": _host(state.best_step)})
             if do_ckpt:
                 save_latest(step)
                 last_saved = step
