@@ -9,6 +9,7 @@ and data order depend only on its own seed.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -391,14 +392,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             items["data_iter"] = grain.checkpoint.CheckpointSave(data_iter)
         commit(mngr, step, "latest", **items)
 
+    val_batches: list = []  # the validation batches on the host, read once (their order is fixed)
+
     def validate(step):
         nonlocal state, eval_step
         t_val = time.time()
-        val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
-        l1_sum, count, limit = np.zeros(S), np.zeros(S), int(config.val_batches)
-        for i, vb in enumerate(val_ds):
-            if limit and i >= limit:
-                break
+        if not val_batches:
+            limit = int(config.val_batches) or None
+            val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
+            val_batches.extend(itertools.islice(val_ds, limit))
+        l1_sum, count = np.zeros(S), np.zeros(S)
+        for vb in val_batches:
             vb = jax.device_put(vb, layout.replicated)
             if ahead is not None and "val" in ahead.pending:  # it serves every later validation too
                 out, eval_step = ahead.call("val", eval_step, state, vb, timing=timing)
