@@ -45,7 +45,23 @@ def machine() -> dict:
         info["mujoco"] = mujoco.__version__
     except ImportError:
         pass
+    info["git_commit"] = git_commit()
     return info
+
+
+def git_commit() -> str | None:
+    """The short commit of this checkout; None where it is no git checkout (a copy of the tree)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    lines = out.stdout.split()
+    # A tree copied without its .git would report an enclosing repository's commit: refuse that.
+    return lines[1] if out.returncode == 0 and len(lines) == 2 and Path(lines[0]).resolve() == root else None
 
 
 @contextlib.contextmanager

@@ -52,17 +52,6 @@ PAPER = {
 }
 
 
-def _git_commit() -> str | None:
-    import subprocess
-
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=os.path.dirname(os.path.abspath(__file__)))
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
 def _list(kind, choices=None):
     def parse(text: str):
         items = [kind(v) for v in text.split(",") if v]
@@ -262,7 +251,7 @@ def main(argv=None) -> dict:
     path = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"latency_{machine['backend']}.json")
 
     def save(result):  # after every batch size: a run stopped at a time limit keeps the rest
-        out = {"benchmark": "latency", "machine": machine, "settings": settings, "git_commit": _git_commit(),
+        out = {"benchmark": "latency", "machine": machine, "settings": settings, "git_commit": machine["git_commit"],
                "paper": PAPER, **result}
         write_result(path, out)
         return out
