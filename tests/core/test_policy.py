@@ -12,6 +12,7 @@ from configs import common
 from wavelet_jax import losses
 from wavelet_jax.models import policy as P
 from wavelet_jax.models.policy import PolicyConfig, WaveletPolicy
+from wavelet_jax.models.resnet import shares_trunk
 from wavelet_jax.summary import abstract_variables, count_params
 
 PAPER_1CAM = 18.20e6
@@ -37,8 +38,9 @@ def test_config_dict_keys_are_policy_config_fields():
 
 def test_stored_config_with_removed_keys_loads():
     """An older workdir's config.json still names stem / depthwise / scan_layers: they are dropped."""
-    stored = dict(PolicyConfig(num_cameras=2).to_dict(), stem="space_to_depth", depthwise="shift", scan_layers=False)
-    assert PolicyConfig.from_dict(stored) == PolicyConfig(num_cameras=2)
+    stored = dict(PolicyConfig(num_cameras=2, shared_backbone=False).to_dict(), stem="space_to_depth",
+                  depthwise="shift", scan_layers=False)
+    assert PolicyConfig.from_dict(stored) == PolicyConfig(num_cameras=2, shared_backbone=False)
     with pytest.raises(ValueError, match=r"unknown keys \['stems'\]"):
         PolicyConfig.from_dict(dict(stored, stems="conv"))
 
@@ -53,6 +55,7 @@ def test_stored_config_with_removed_keys_loads():
         ({"num_heads": 5}, "not divisible by num_heads 5"),
         ({"condense_kernel": 0}, "15x20 trunk positions of a 480x640 image as tokens, so num_tokens must be 300, got 39"),
         ({"condense_kernel": -1}, "condense_kernel must be >= 1"),
+        ({"shared_backbone": "false"}, "shared_backbone must be True, False or None, got 'false'"),
     ],
 )
 def test_bad_config_raises(override, match):
@@ -66,11 +69,28 @@ def test_bad_config_raises(override, match):
 
 
 def test_paper_parameter_count():
-    one = count_params(abstract_variables(PolicyConfig())["params"])
-    two = count_params(abstract_variables(PolicyConfig(num_cameras=2))["params"])
-    print(f"\nparameters: 1 camera {one / 1e6:.2f} M (paper 18.20 M), 2 cameras {two / 1e6:.2f} M (paper 25.31 M)")
-    assert abs(one - PAPER_1CAM) / PAPER_1CAM < 0.10
-    assert two > one
+    one_vars = abstract_variables(PolicyConfig())["params"]
+    one = count_params(one_vars)
+    two_vars = abstract_variables(PolicyConfig(num_cameras=2))["params"]
+    two = count_params(two_vars)
+    per_camera = count_params(abstract_variables(PolicyConfig(num_cameras=2, shared_backbone=False))["params"])
+    print(f"\nparameters: 1 camera {one / 1e6:.2f} M (paper 18.20 M), 2 cameras {two / 1e6:.2f} M (paper 25.31 M; "
+          f"{per_camera / 1e6:.2f} M with one ResNet18 per camera)")
+    assert abs(one - PAPER_1CAM) < 0.05e6
+    # One camera keeps the tree of earlier runs (its trunk is backbones_0, also with shared_backbone=False).
+    assert "backbones_0" in one_vars and "backbone" not in one_vars
+    assert jax.tree.structure(one_vars) == jax.tree.structure(
+        abstract_variables(PolicyConfig(shared_backbone=False))["params"])
+    # Two cameras share the ResNet18, tokenizer and EfficientNet-B0: only the camera embedding, the
+    # view projection (64 more inputs) and W_f (1280 more inputs) grow.
+    assert "backbone" in two_vars and "backbones_0" not in two_vars
+    cfg = PolicyConfig()
+    grown = cfg.aux_cam_dim + cfg.view_dim * cfg.d_model + 1280 * cfg.memory_fused_dim
+    assert two - one == grown
+    # The paper's 25.31 M lies between: above this structure, below any with a second ResNet18.
+    resnet = count_params(one_vars["backbones_0"])
+    assert two < PAPER_2CAM < one + resnet
+    assert per_camera == two + resnet
 
 
 def test_paper_data_flow_shapes():
@@ -235,7 +255,8 @@ def test_tiny_model_trains_on_fixed_batch(tiny_cfg, tiny_batch, tiny_variables, 
         {"use_se2md": False, "wavelet": "coif3"},
         {"use_wpm": False, "wavelet": "db5"},
         {"wavelet": "sym5", "norm": "frozen_bn"},
-        {"wavelet": "bior2.4", "levels": 2, "shared_backbone": True, "num_cameras": 2},
+        {"wavelet": "bior2.4", "levels": 2, "num_cameras": 2},  # one trunk for both cameras
+        {"shared_backbone": False, "num_cameras": 2},  # one trunk per camera
         {"condense_kernel": 0, "num_tokens": 4},  # no condensation: the 2x2 trunk positions are the tokens
         {"qpos_token": True},  # the robot state also as one encoder token
         {"query_pos_every_layer": True},  # decoder positions in every decoder layer (DETR style)
@@ -258,8 +279,10 @@ def test_variants_run(tiny_cfg, helpers, override):
         assert "decoder" in params and not any(k.startswith("se2md") for k in params)
     if not cfg.use_se2md:
         assert "shared_decoder" in params and not any(k.startswith("se2md") for k in params)
-    if cfg.shared_backbone:
+    if shares_trunk(cfg):
         assert "backbone" in params and "backbones_0" not in params
+    else:
+        assert [k for k in params if k.startswith("backbone")] == [f"backbones_{i}" for i in range(cfg.num_cameras)]
     if cfg.norm == "frozen_bn":
         assert "batch_stats" in variables
     assert ("condense" in params["tokenizer"]) == (cfg.condense_kernel > 0)
@@ -362,7 +385,7 @@ def test_with_pretrained_backbones_places_weights(tiny_cfg, helpers):
     from wavelet_jax.models.efficientnet import EfficientNetB0
     from wavelet_jax.models.resnet import ResNet18
 
-    cfg = dataclasses.replace(tiny_cfg, norm="frozen_bn", num_cameras=2)
+    cfg = dataclasses.replace(tiny_cfg, norm="frozen_bn", num_cameras=2, shared_backbone=False)
     model = WaveletPolicy(cfg)
     b = helpers.make_inputs(cfg, batch=1)
     variables = helpers.host_variables(model, b["images"], b["qpos"], b["background"], seed=0)
@@ -398,7 +421,7 @@ def test_summary_counts_match_real_init(tiny_cfg, tiny_variables, tmp_path, caps
     out = tmp_path / "summary.json"
     assert summary.main(["--preset", "tiny", "--cameras", "2", "--image", "64x96", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "backbones_1" in printed and "actions" in printed
+    assert "backbone " in printed and "backbones_0" not in printed and "actions" in printed
     import json
 
     written = json.loads(out.read_text())["config"]

@@ -24,7 +24,7 @@ import numpy as np
 from wavelet_jax import wavelets
 from wavelet_jax.models.common import ModelConfigMixin
 from wavelet_jax.models.efficientnet import EfficientNetB0
-from wavelet_jax.models.resnet import camera_features, camera_trunks, normalize_imagenet
+from wavelet_jax.models.resnet import camera_features, camera_trunks, normalize_imagenet, shares_trunk
 from wavelet_jax.models.tokens import AuxiliaryMap, VisualTokenizer, WorldPriorMemory
 from wavelet_jax.models.transformer import (
     CrossAttentionBlock,
@@ -44,7 +44,10 @@ class PolicyConfig(ModelConfigMixin):
 
     Defaults are the paper's (Table "Key hyperparameters") and, where it is silent, the authors'
     public release (d, heads, feed-forward, encoder depth) or our choice (K, decoder depth, the
-    auxiliary-map split), picked so the one-camera model has the paper's 18.20 M parameters.
+    auxiliary-map split), picked so the one-camera model has the paper's 18.20 M parameters. Several
+    cameras share the ResNet18, the tokenizer and the EfficientNet-B0 (the paper's one ``E_bg``); only
+    the camera embeddings, ``view_proj`` and ``W_f`` grow with the views (18.38 M for two; the paper
+    reports 25.31 M, more than this structure has and less than any with a second ResNet18).
     """
 
     # Observation / action sizes.
@@ -58,7 +61,10 @@ class PolicyConfig(ModelConfigMixin):
     wavelet: str = "haar"  # one of wavelets.WAVELET_BASES (periodised filter banks)
     # Visual trunk and tokens.
     backbone_width: int = 64  # ResNet18 stem width (64 = standard; 8 * width channels out)
-    shared_backbone: bool = False  # False: one ResNet18 per camera (nearer the paper's 2-camera count)
+    # One ResNet18 over every camera (True) or one per camera (False: each view its own features, +11.2 M a
+    # camera). None: shared when num_cameras > 1, as in the paper (its 2-camera count has no room for a second
+    # ResNet18) and ACT; one camera's trunk is then ``backbones_0``, as with False.
+    shared_backbone: bool | None = None
     norm: str = "group"  # "group" (from scratch) or "frozen_bn" (imported ImageNet weights)
     token_dim: int = 512  # channels after the 1x1 projection of [trunk map; aux map]
     aux_pos_dim: int = 128  # 2-D sine positional encoding channels of the aux map
@@ -111,6 +117,8 @@ class PolicyConfig(ModelConfigMixin):
                              f"(levels S = {self.levels})")
         if self.wavelet not in wavelets.WAVELET_BASES:
             raise ValueError(f"PolicyConfig.wavelet {self.wavelet!r} is not one of {wavelets.WAVELET_BASES}")
+        if self.shared_backbone not in (None, True, False):
+            raise ValueError(f"PolicyConfig.shared_backbone must be True, False or None, got {self.shared_backbone!r}")
         if self.aux_pos_dim % 4:
             raise ValueError(f"PolicyConfig.aux_pos_dim {self.aux_pos_dim} must be divisible by 4")
 
@@ -298,7 +306,7 @@ class WaveletPolicy(nn.Module):
 def backbone_paths(cfg) -> dict[str, tuple[tuple[str, ...], ...]]:
     """Module paths of the CNNs in a ``PolicyConfig``'s or ``ACTConfig``'s variable collections:
     ``{"resnet18": (("backbones_0",), ...) or (("backbone",),), "efficientnet_b0": (...) or ()}``."""
-    resnets = (("backbone",),) if cfg.shared_backbone else tuple((f"backbones_{i}",) for i in range(cfg.num_cameras))
+    resnets = (("backbone",),) if shares_trunk(cfg) else tuple((f"backbones_{i}",) for i in range(cfg.num_cameras))
     effnets = (("world_memory", "background_encoder"),) if getattr(cfg, "use_wpm", False) else ()
     return {"resnet18": resnets, "efficientnet_b0": effnets}
 

@@ -20,7 +20,7 @@ from wavelet_jax.models.common import (check_image_input, check_norm, conv_init,
                                        normalize_imagenet, space_to_depth_conv7x7s2)
 
 __all__ = ["BasicBlock", "ResNet18", "SpaceToDepthStem", "camera_features", "camera_trunks", "normalize_imagenet",
-           "resnet18_output_shape"]
+           "resnet18_output_shape", "shares_trunk"]
 
 # Blocks per stage of ResNet18.
 STAGE_BLOCKS = (2, 2, 2, 2)
@@ -97,11 +97,17 @@ class ResNet18(nn.Module):
         return x
 
 
+def shares_trunk(cfg) -> bool:
+    """Whether one ResNet18 runs over every camera: ``cfg.shared_backbone``, where None means
+    ``num_cameras > 1`` (so one camera's trunk is ``backbones_0``, as with False)."""
+    return cfg.num_cameras > 1 if cfg.shared_backbone is None else bool(cfg.shared_backbone)
+
+
 def camera_trunks(cfg) -> dict[str, Any]:
     """The camera trunks of a model config (``PolicyConfig``, ``ACTConfig``), by attribute name:
-    ``{"backbone": ResNet18}`` when ``cfg.shared_backbone``, else ``{"backbones": [one per camera]}``."""
+    ``{"backbone": ResNet18}`` when ``shares_trunk(cfg)``, else ``{"backbones": [one per camera]}``."""
     make = lambda: ResNet18(width=cfg.backbone_width, norm=cfg.norm, dtype=cfg.compute_dtype)  # noqa: E731
-    if cfg.shared_backbone:
+    if shares_trunk(cfg):
         return {"backbone": make()}
     return {"backbones": [make() for _ in range(cfg.num_cameras)]}
 
@@ -112,7 +118,7 @@ def camera_features(model: nn.Module, images: jax.Array) -> jax.Array:
     cfg = model.cfg
     b, c = images.shape[:2]
     x = normalize_imagenet(images, dtype=cfg.compute_dtype)
-    if cfg.shared_backbone:
+    if shares_trunk(cfg):
         feats = model.backbone(x.reshape((b * c,) + x.shape[2:]))
         feats = feats.reshape((b, c) + feats.shape[1:])
     else:
