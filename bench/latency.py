@@ -15,7 +15,7 @@ per call at batch 1, throughput is frames/s = batch / median call time at each `
 size. Parameters are random (the values do not change the cost); parameter counts come from
 ``jax.eval_shape`` of the full-size model, so they need no compilation.
 
-Models: ``wavelet1`` / ``wavelet2`` (the paper's configuration, one ResNet18 per camera) and
+Models: ``wavelet1`` / ``wavelet2`` (the paper's configuration; two cameras share one ResNet18) and
 ``act1`` / ``act2`` (d = 512, 8 heads, ff 3200, 4 encoder layers, 1 decoder layer, H = 40, one
 ResNet18 shared by the cameras as in ACT). The table also lists ACT's nominal size (7 decoder layers,
 H = 100), which ACT's 83.92 M refers to; its extra decoder layers never reach the output, so they

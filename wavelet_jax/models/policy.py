@@ -45,9 +45,8 @@ class PolicyConfig(ModelConfigMixin):
     Defaults are the paper's (Table "Key hyperparameters") and, where it is silent, the authors'
     public release (d, heads, feed-forward, encoder depth) or our choice (K, decoder depth, the
     auxiliary-map split), picked so the one-camera model has the paper's 18.20 M parameters. Several
-    cameras share the ResNet18, the tokenizer and the EfficientNet-B0 (the paper's one ``E_bg``); only
-    the camera embeddings, ``view_proj`` and ``W_f`` grow with the views (18.38 M for two; the paper
-    reports 25.31 M, more than this structure has and less than any with a second ResNet18).
+    cameras share the ResNet18, tokenizer and EfficientNet-B0 (the paper's one ``E_bg``); only the camera
+    embeddings, ``view_proj`` and ``W_f`` grow (the paper's 25.31 M for two fits no structure it describes).
     """
 
     # Observation / action sizes.
