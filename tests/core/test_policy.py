@@ -77,10 +77,11 @@ def test_paper_parameter_count():
     print(f"\nparameters: 1 camera {one / 1e6:.2f} M (paper 18.20 M), 2 cameras {two / 1e6:.2f} M (paper 25.31 M; "
           f"{per_camera / 1e6:.2f} M with one ResNet18 per camera)")
     assert abs(one - PAPER_1CAM) < 0.05e6
-    # One camera keeps the tree of earlier runs (its trunk is backbones_0, also with shared_backbone=False).
+    # One camera keeps the tree of earlier runs: its trunk is backbones_0, and shared_backbone=False (the
+    # earlier default) is the same config.
     assert "backbones_0" in one_vars and "backbone" not in one_vars
-    assert jax.tree.structure(one_vars) == jax.tree.structure(
-        abstract_variables(PolicyConfig(shared_backbone=False))["params"])
+    assert PolicyConfig(shared_backbone=False) == PolicyConfig()
+    assert "backbone" in abstract_variables(PolicyConfig(shared_backbone=True))["params"]
     # Two cameras share the ResNet18, tokenizer and EfficientNet-B0: only the camera embedding, the
     # view projection (64 more inputs) and W_f (1280 more inputs) grow.
     assert "backbone" in two_vars and "backbones_0" not in two_vars

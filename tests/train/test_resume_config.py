@@ -71,3 +71,25 @@ def test_removed_model_fields_of_an_older_config_json_are_ignored(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ConfigError, match="different config"):
         write_config(tmp_path, c, STATS, [0])
+
+
+def test_one_camera_config_stored_with_shared_backbone_false_resumes_and_fine_tunes(tmp_path):
+    """One camera: shared_backbone False (the earlier default, in older config.json) and None (the
+    default now) are the same network; two cameras: they are not."""
+    from wavelet_jax.train.finetune import model_differences
+
+    c = common.get_config("insertion", "smoke")
+    assert c.model.shared_backbone is None
+    write_config(tmp_path, c, STATS, [0])
+    meta = json.loads((tmp_path / "config.json").read_text())
+    meta["config"]["model"]["shared_backbone"] = False
+    (tmp_path / "config.json").write_text(json.dumps(meta))
+    write_config(tmp_path, c, STATS, [0])  # the same run: accepted
+    assert model_differences(ml_collections.ConfigDict(meta["config"]), c) == []
+    two = common.get_config("insertion", "smoke,cameras=('top','angle')")
+    meta["config"]["cameras"] = ["top", "angle"]
+    assert model_differences(ml_collections.ConfigDict(meta["config"]), two) == [
+        "model.shared_backbone (source False, here None)"]
+    (tmp_path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ConfigError, match=r"different config \(fields \['model'\]\)"):
+        write_config(tmp_path, two, STATS, [0])

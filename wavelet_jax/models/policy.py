@@ -62,7 +62,7 @@ class PolicyConfig(ModelConfigMixin):
     backbone_width: int = 64  # ResNet18 stem width (64 = standard; 8 * width channels out)
     # One ResNet18 over every camera (True) or one per camera (False: each view its own features, +11.2 M a
     # camera). None: shared when num_cameras > 1, as in the paper (its 2-camera count has no room for a second
-    # ResNet18) and ACT; one camera's trunk is then ``backbones_0``, as with False.
+    # ResNet18) and ACT; one camera's trunk is then ``backbones_0`` (False is stored as None there).
     shared_backbone: bool | None = None
     norm: str = "group"  # "group" (from scratch) or "frozen_bn" (imported ImageNet weights)
     token_dim: int = 512  # channels after the 1x1 projection of [trunk map; aux map]
@@ -118,6 +118,8 @@ class PolicyConfig(ModelConfigMixin):
             raise ValueError(f"PolicyConfig.wavelet {self.wavelet!r} is not one of {wavelets.WAVELET_BASES}")
         if self.shared_backbone not in (None, True, False):
             raise ValueError(f"PolicyConfig.shared_backbone must be True, False or None, got {self.shared_backbone!r}")
+        if self.num_cameras == 1 and self.shared_backbone is False:  # the same network as None: one form,
+            object.__setattr__(self, "shared_backbone", None)  # so a config stored with False still matches
         if self.aux_pos_dim % 4:
             raise ValueError(f"PolicyConfig.aux_pos_dim {self.aux_pos_dim} must be divisible by 4")
 

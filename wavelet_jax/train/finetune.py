@@ -30,7 +30,7 @@ import numpy as np
 from wavelet_jax import checkpoint as ckpt
 from wavelet_jax.data.stats import write_json_atomic
 from wavelet_jax.flat import FlatParams
-from wavelet_jax.train.config import ConfigError
+from wavelet_jax.train.config import ConfigError, config_fingerprint
 
 __all__ = ["FINE_SUBBANDS", "ALLOWED_MODEL_DIFFERENCES", "DecoderLayout", "FineTuning", "decoder_layout",
            "method_label", "model_differences", "r_fine", "setup", "subband_names", "summarize", "update_sq_norms"]
@@ -198,8 +198,7 @@ def _architecture(config: Mapping[str, Any]) -> dict[str, Any]:
         "image_size": list(config["image_size"]),
         "horizon": int(config["horizon"]),
     }
-    model = config["model"]
-    model = model.to_dict() if hasattr(model, "to_dict") else dict(model)
+    model = config_fingerprint(config)["model"]  # as the policy builds it, defaults filled in
     out.update({f"model.{k}": v for k, v in model.items() if k not in ckpt.REMOVED_MODEL_KEYS})
     return json.loads(json.dumps(out))  # tuples and lists compare equal
 
