@@ -32,6 +32,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from bench.common import machine, write_json
 from envs import TASKS
 from wavelet_jax.cli import hw_type
@@ -142,7 +144,8 @@ def markdown(results: dict) -> str:
                 last = list(point["stages"].values())[-1] if point["stages"] else []
                 mean = sum(last) / len(last) if last else float("nan")
                 std = (sum((x - mean) ** 2 for x in last) / len(last)) ** 0.5 if last else float("nan")
-                lines.append(f"| {task} | {method} | {point['step']} | {point['params_step']} | {mean:.1f} +- {std:.1f} |")
+                steps = ", ".join(str(x) for x in point["params_step"])
+                lines.append(f"| {task} | {method} | {point['step']} | {steps} | {mean:.1f} +- {std:.1f} |")
     cmds = results.get("commands") or []
     if cmds:
         lines += ["", "Commands run on this directory (with --jobs > 1 the phases of different runs overlap, "
@@ -226,7 +229,7 @@ def learning_curve(path: Path) -> list[dict]:
     """The ``--eval-every`` rows of a run's metrics.jsonl, in step order: ``{"step", "params_step"
     (per seed: the best-validation step whose parameters ran), "stages": {name: per-seed %}}``."""
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
-    return [{"step": r["step"], "params_step": r.get("params_step"),
+    return [{"step": r["step"], "params_step": [int(x) for x in np.atleast_1d(r.get("params_step", []))],
              "stages": {k[len("success_"):]: v for k, v in r.items() if k.startswith("success_")}}
             for r in rows if r.get("split") == "eval"]
 
