@@ -119,8 +119,8 @@ def markdown(results: dict) -> str:
         f"Machine: {results['machine'].get('device')} ({results['machine'].get('backend')}), "
         f"jax {results['machine'].get('jax')}; settings: {json.dumps(results['settings'])}",
         "",
-        "| task | method | seeds | steps | stage | ours, % (mean +- std over seeds) | paper, % |",
-        "|---|---|---|---|---|---|---|",
+        "| task | method | seeds | steps | stage | ours, % (mean +- std over seeds) | 95% over seeds (t) | paper, % |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for task, per_method in results["tasks"].items():
         for method, r in per_method.items():
@@ -129,9 +129,10 @@ def markdown(results: dict) -> str:
             paper = PAPER.get(method, {}).get(task, ())
             for j, (name, st) in enumerate(r["stages"].items()):
                 p = f"{paper[j]:.1f}" if j < len(paper) else "-"
+                ci = "[{:.0f}, {:.0f}]".format(*st["ci95_seeds"]) if st.get("ci95_seeds") else "-"
                 lines.append(
                     f"| {task} | {method} | {r['seeds']} | {r['steps']} | {name} | "
-                    f"{st['mean']:.1f} +- {st['std']:.1f} | {p} |"
+                    f"{st['mean']:.1f} +- {st['std']:.1f} | {ci} | {p} |"
                 )
     curves = [(task, method, r["curve"]) for task, per_method in results["tasks"].items()
               for method, r in per_method.items() if isinstance(r, dict) and r.get("curve")]

@@ -452,3 +452,19 @@ def test_scripted_eval_json_names_its_table_colour(tmp_path):
     evaluate_scripted("transfer_cube", episodes=1, cameras=(), table_color="black", episode_length=2,
                       out=tmp_path / "eval", progress=False)
     assert json.loads((tmp_path / "eval" / "eval.json").read_text())["table_color"] == "black"
+
+
+def test_seed_interval_is_students_t_over_the_seeds():
+    from wavelet_jax.evaluation.report import seed_interval, stage_table
+
+    # Three seeds: t(2) = 4.303; mean 51.33, sample std 16.50.
+    lo, hi = seed_interval([65.0, 56.0, 33.0])
+    assert (round(lo, 1), round(hi, 1)) == (10.3, 92.3)
+    assert seed_interval([80.0, 16.0, 84.0]) == (0.0, 100.0)  # clipped to the possible rates
+    assert seed_interval([50.0]) is None
+    # 31 seeds: past the table, t(30) = 2.042 (the expansion within 0.3%).
+    rates = [float(x) for x in np.random.default_rng(0).uniform(0, 100, 31)]
+    half = (seed_interval(rates)[1] - seed_interval(rates)[0]) / 2
+    assert half == pytest.approx(2.042 * np.std(rates, ddof=1) / np.sqrt(31), rel=3e-3)
+    table = stage_table([np.array([[1, 1, 0]] * 2), np.array([[1, 0, 0]] * 2)], ["a", "b", "c"])
+    assert table["stages"]["a"]["ci95_seeds"] == [100.0, 100.0] and table["stages"]["b"]["ci95_seeds"][0] == 0.0

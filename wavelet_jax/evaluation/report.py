@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["wilson_interval", "stage_table", "table_markdown", "sweep_markdown", "write_video", "ffmpeg_fork_allowed", "bar_chart"]
+__all__ = ["wilson_interval", "seed_interval", "stage_table", "table_markdown", "sweep_markdown", "write_video", "ffmpeg_fork_allowed", "bar_chart"]
 
 Z95 = 1.959963984540054
 
@@ -31,11 +31,30 @@ def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+# Student t's 0.975 quantiles for 1..9 degrees of freedom (the paper runs 10 seeds).
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262)
+
+
+def seed_interval(rates: Sequence[float]) -> tuple[float, float] | None:
+    """95% interval of the mean over seeds (Student t on the seeds' rates, clipped to [0, 100]): it
+    carries the seed-to-seed variance that the pooled Wilson interval leaves out. None for one seed."""
+    n = len(rates)
+    if n < 2:
+        return None
+    df, z = n - 1, Z95
+    # Beyond the table, the Cornish-Fisher expansion of the t quantile (within 0.3% from 10 on).
+    t = T975[df - 1] if df <= len(T975) else z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+    half = t * float(np.std(rates, ddof=1)) / math.sqrt(n)
+    mean = float(np.mean(rates))
+    return max(0.0, mean - half), min(100.0, mean + half)
+
+
 def stage_table(stages_per_seed: Sequence[np.ndarray], stage_names: Sequence[str]) -> dict:
     """``stages_per_seed``: one bool array [N_episodes, 3] per seed -> the table dict.
 
-    Percentages: ``{"stages": {name: {"mean", "std", "per_seed", "ci95": [lo, hi], "successes",
-    "episodes"}}, "num_seeds", "episodes_per_seed"}``.
+    Percentages: ``{"stages": {name: {"mean", "std", "per_seed", "ci95": [lo, hi] (pooled episodes,
+    Wilson), "ci95_seeds": [lo, hi] | None (``seed_interval``), "successes", "episodes"}},
+    "num_seeds", "episodes_per_seed"}``.
     """
     table = {}
     for j, name in enumerate(stage_names):
@@ -48,6 +67,7 @@ def stage_table(stages_per_seed: Sequence[np.ndarray], stage_names: Sequence[str
             "std": float(np.std(rates)),
             "per_seed": rates,
             "ci95": [100.0 * lo, 100.0 * hi],
+            "ci95_seeds": None if (si := seed_interval(rates)) is None else list(si),
             "successes": succ,
             "episodes": trials,
         }
@@ -65,6 +85,9 @@ def table_markdown(title: str, table: dict) -> str:
         f"{table['stages'][n]['mean']:.1f} ± {table['stages'][n]['std']:.1f}" for n in names) + " |")
     lines.append("| 95% CI (pooled episodes) | " + " | ".join(
         f"[{table['stages'][n]['ci95'][0]:.1f}, {table['stages'][n]['ci95'][1]:.1f}]" for n in names) + " |")
+    if table["num_seeds"] > 1:
+        lines.append("| 95% CI over seeds (Student t) | " + " | ".join(
+            "[{:.1f}, {:.1f}]".format(*table["stages"][n]["ci95_seeds"]) for n in names) + " |")
     lines.append("")
     lines.append(f"{table['num_seeds']} seed(s), {table['episodes_per_seed']} episodes per seed.")
     return "\n".join(lines) + "\n"
