@@ -4,8 +4,8 @@
     # one GPU (their compiles, host work, overlap the others' training); the success of the
     # best-validation parameters every 5000 steps gives the equal-step learning curves; the same
     # command again resumes from the checkpoints
-    python -m bench.reproduce --tasks insertion,transfer_plus,stack_two_blocks --methods wavelet,act \
-        --seeds 3 --image 120x160 --steps 20000 --eval-every 5000 --jobs 6 --record-batch 100 \
+    python -m bench.reproduce --tasks insertion,transfer_plus,stack_two_blocks --methods wavelet,act \\
+        --seeds 3 --image 120x160 --steps 20000 --eval-every 5000 --jobs 6 --record-batch 100 \\
         --video 0 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python -m bench.reproduce --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
