@@ -210,7 +210,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     ``before_first_step()`` once the run is set up, before its first step is compiled (its time is
     ``timing_s["wait_s"]``, outside ``max_train_seconds``). ``make_evaluator(config, pdef, stats)``
     -> ``evaluator(variables of every seed) -> {name: [S]}``, the rollouts that ``config.eval.every``
-    > 0 and fine-tuning's ``eval_at_end`` need (train.py passes ``harness.TrainingEvaluator``).
+    > 0 (of the best-validation parameters so far) and fine-tuning's ``eval_at_end`` (of the final
+    ones) need (train.py passes ``harness.TrainingEvaluator``).
 
     Everything is checked before anything is written: ``ConfigError`` for a bad config, a short dataset
     or a workdir of another run, ``EpisodeError`` for a bad episode, ``CheckpointError`` for a checkpoint
