@@ -455,6 +455,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
     pbar = tqdm(total=num_steps, initial=start_step, desc=f"train {config.task}", unit="step",
                 disable=jax.process_index() != 0 or not config.progress, dynamic_ncols=True)
+    pbar.set_postfix_str("compiling the train step", refresh=True)  # until the first step's metrics
     step = start_step
     evaluator = None
     # max_train_seconds from the loop's start (0 = none): the run stops at the first step past it,
@@ -481,6 +482,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             if step == start_step + 1:
                 jax.block_until_ready(ring)
                 timing["first_step_s"] = time.time() - t_loop
+                pbar.set_postfix_str("")
                 if jax.process_index() == 0:
                     tqdm.write(f"first step (compile included): {timing['first_step_s']:.1f} s")
                 if on_first_step is not None:
@@ -498,9 +500,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                     mean, sps = out
                     pbar.set_postfix(loss=f"{float(np.mean(mean['loss'])):.4f}", sps=f"{sps:.2f}")
             if do_val:
+                if "first_validation_s" not in timing:
+                    pbar.set_postfix_str("first validation (compiling it)", refresh=True)
                 val = validate(step)
                 pbar.set_postfix(loss=f"{float(np.mean(mean['loss'])):.4f}", val=f"{float(np.mean(val)):.4f}")
             if do_eval:
+                pbar.set_postfix_str(f"rollouts of the best parameters ({int(config.eval.episodes)} a seed)", refresh=True)
                 if evaluator is None:
                     evaluator = make_evaluator(config, pdef, stats)
                 # The parameters the run would pick now (the paper's protocol): the best validation so far.
