@@ -142,9 +142,8 @@ def markdown(results: dict) -> str:
                   "|---|---|---|---|---|"]
         for task, method, curve in curves:
             for point in curve:
-                last = list(point["stages"].values())[-1] if point["stages"] else []
-                mean = sum(last) / len(last) if last else float("nan")
-                std = (sum((x - mean) ** 2 for x in last) / len(last)) ** 0.5 if last else float("nan")
+                last = list(point["stages"].values())[-1] if point["stages"] else [float("nan")]
+                mean, std = float(np.mean(last)), float(np.std(last))
                 steps = ", ".join(str(x) for x in point["params_step"])
                 lines.append(f"| {task} | {method} | {point['step']} | {steps} | {mean:.1f} +- {std:.1f} |")
     cmds = results.get("commands") or []

@@ -9,6 +9,7 @@ and data order depend only on its own seed.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
@@ -317,6 +318,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     eval_step = jax.jit(over_seeds_eval(make_eval_step(pdef, stats), layout), compiler_options=options)
     best_step_fn = jax.jit(jax.vmap(update_best), out_shardings=state_sharding, donate_argnums=0)
 
+    @functools.cache
+    def val_batches() -> list:
+        """The validation batches on the host, read once per run (the split's order is fixed)."""
+        val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
+        return list(itertools.islice(val_ds, int(config.val_batches) or None))
+
     # The train step (device loader only: grain's first batch is not at hand yet), then the
     # validation step, compiled in a thread while the initial state is made or restored; not for a
     # run that waits in before_first_step (it compiles after the wait).
@@ -327,7 +334,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             jobs.append(("train", train_step, lambda: (abstract_state, ring, data_keys, arrays)))
         if int(config.val_every) > 0:
             def val_args():
-                vb = next(iter(pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))))
+                vb = val_batches()[0]
                 put = jax.tree.map(lambda x: jax.ShapeDtypeStruct(
                     np.shape(x), jax.dtypes.canonicalize_dtype(np.asarray(x).dtype), sharding=layout.replicated), vb)
                 return abstract_state, put
@@ -393,17 +400,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             items["data_iter"] = grain.checkpoint.CheckpointSave(data_iter)
         commit(mngr, step, "latest", **items)
 
-    val_batches: list = []  # the validation batches on the host, read once (their order is fixed)
-
     def validate(step):
         nonlocal state, eval_step
         t_val = time.time()
-        if not val_batches:
-            limit = int(config.val_batches) or None
-            val_ds = pipeline.make_dataset(data_dir, cameras, H, B, split="val", **loader_kwargs(config))
-            val_batches.extend(itertools.islice(val_ds, limit))
         l1_sum, count = np.zeros(S), np.zeros(S)
-        for vb in val_batches:
+        for vb in val_batches():
             vb = jax.device_put(vb, layout.replicated)
             if ahead is not None and "val" in ahead.pending:  # it serves every later validation too
                 out, eval_step = ahead.call("val", eval_step, state, vb, timing=timing)
