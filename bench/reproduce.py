@@ -1,11 +1,11 @@
 """From nothing to the paper's simulation table: record, train seed-parallel, evaluate, tabulate.
 
-    # one GPU: three tasks, both methods on the same demonstrations (bfloat16), six processes on
-    # one GPU (their compiles, host work, overlap the others' training); the success of the
-    # best-validation parameters every 5000 steps gives the equal-step learning curves; the same
-    # command again resumes from the checkpoints
+    # one GPU: three tasks, both methods on the same demonstrations (bfloat16), two processes at a
+    # time (one compiles while the other trains); the success of the best-validation parameters
+    # every 5000 steps gives the equal-step learning curves; the same command again resumes from
+    # the checkpoints
     python -m bench.reproduce --tasks insertion,transfer_plus,stack_two_blocks --methods wavelet,act \\
-        --seeds 3 --image 120x160 --steps 20000 --eval-every 5000 --jobs 6 --record-batch 100 \\
+        --seeds 3 --image 120x160 --steps 20000 --eval-every 5000 --jobs 2 --record-batch 100 \\
         --video 0 --out runs/reproduce
     # a CPU smoke run of the whole pipeline (tiny models, minutes)
     python -m bench.reproduce --tasks transfer_cube --methods wavelet --seeds 2 --smoke --out /tmp/repro
@@ -421,8 +421,9 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=1,
                    help="run up to N (task, method) runs at once, each in its own process on the same "
                         "device(s) with 0.9/N of each accelerator's memory (unless XLA_PYTHON_CLIENT_* is "
-                        "set): compiling is host work, so concurrent runs overlap their compiles and keep "
-                        "the accelerator busy. The demonstrations are recorded first, one process per "
+                        "set): concurrent runs overlap their compiles (host work), but their steps share "
+                        "the accelerator by time-slicing, so keep N small (nine runs on one H100 each "
+                        "trained at a fifth of a lone run's speed). The demonstrations are recorded first, one process per "
                         "task; each process logs to <out>/logs/. 1: everything in this process, in order")
     p.add_argument("--compilation-cache", default=None, metavar="DIR",
                    help="JAX's persistent compilation cache, on CPUs only: a resumed command and the later runs "
