@@ -209,12 +209,21 @@ def run_method(task: str, method: str, c, args, on_first_step=None, before_first
     wd = Path(args.out) / "runs" / f"{task}_{method}"
     t0 = time.time()
     c.max_train_seconds = train_budget(args, t0)  # what is left of the deadline now
+    evaluators = []
+
+    def make_evaluator(config, pdef, stats):
+        evaluators.append(TrainingEvaluator(config, pdef, stats))
+        return evaluators[-1]
+
     summary = train_and_evaluate(c, wd, on_first_step=on_first_step, before_first_step=before_first_step,
-                                 make_evaluator=TrainingEvaluator)
+                                 make_evaluator=make_evaluator)
     train_s = time.time() - t0
     t0 = time.time()
+    # The final evaluation plays the same test episodes as the run's own (--eval-every) with its
+    # compiled program, where there is one and no videos are asked for.
     ev = evaluate_workdir(wd, episodes=args.eval_episodes, checkpoint=args.checkpoint,
-                          batch_size=min(args.eval_batch, args.eval_episodes), video=args.video)
+                          batch_size=min(args.eval_batch, args.eval_episodes), video=args.video,
+                          evaluator=evaluators[0] if evaluators and not args.video else None)
     entry = {
         "seeds": int(c.num_seeds), "steps": summary["steps"], "target_steps": int(c.num_steps),
         "train_complete": summary.get("complete", True), "best_val_l1": summary["best_val_l1"],

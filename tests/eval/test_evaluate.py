@@ -268,6 +268,43 @@ def test_execution_override_reaches_the_rollout(smoke_workdir, monkeypatch):
     assert seen[-1] == harness.Execution(mode="ensemble", k=0.01)
 
 
+def test_in_training_rollouts_compiled_ahead_serve_the_final_evaluation(tmp_path):
+    # With compile_ahead on, the eval.every rollouts run the program compiled in the ahead thread (the
+    # jitted rollout never compiles), and evaluate_workdir handed that evaluator (bench.reproduce's final
+    # evaluation) plays the same test episodes with it: the rates of the run's last eval row, and the
+    # table of an evaluation that builds and compiles its own rollout.
+    from tests.eval.conftest import smoke_config
+    from tests.train.common import write_dataset
+    from wavelet_jax.train import train_and_evaluate
+
+    cfg = smoke_config(write_dataset(tmp_path / "data"))
+    cfg.compile_ahead = "on"
+    cfg.eval.every, cfg.eval.episodes, cfg.eval.batch_size = 4, 4, 2
+    evaluators = []
+
+    def make_evaluator(config, pdef, stats):
+        evaluators.append(harness.TrainingEvaluator(config, pdef, stats))
+        return evaluators[-1]
+
+    wd = tmp_path / "run"
+    timing = train_and_evaluate(cfg, wd, make_evaluator=make_evaluator)["timing_s"]
+    assert len(evaluators) == 1 and timing["ahead_eval_compile_s"] > 0 and "ahead_eval_wait_s" in timing
+    ev = evaluators[0]
+    assert ev.program is not None and ev.rollout._cache_size() == 0
+    row = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()][-1]
+    assert row["split"] == "eval" and row["step"] == 4
+    reused = evaluate_workdir(wd, episodes=4, batch_size=2, evaluator=ev, progress=False, out=tmp_path / "e1")
+    assert ev.program is not None and ev.rollout._cache_size() == 0  # the loaded checkpoint fits the program
+    for name, st in reused["table"]["stages"].items():
+        assert st["per_seed"] == row[f"success_{name}"], name
+    own = evaluate_workdir(wd, episodes=4, batch_size=2, progress=False, out=tmp_path / "e2")
+    assert own["table"] == reused["table"]
+    with pytest.raises(EvaluationError, match="differ from the evaluator's 4, 2, 10000"):
+        evaluate_workdir(wd, episodes=3, batch_size=2, evaluator=ev, progress=False)
+    with pytest.raises(EvaluationError, match="records no videos"):
+        evaluate_workdir(wd, episodes=4, batch_size=2, evaluator=ev, video=1, progress=False)
+
+
 def test_parse_occlusion_accepts_good_ranges():
     assert parse_occlusion("0.06:0.10") == (0.06, 0.10)
     assert parse_occlusion("0.05") == (0.05, 0.05)

@@ -25,7 +25,7 @@ from wavelet_jax import checkpoint as ckpt
 from wavelet_jax.cli import UserError
 from wavelet_jax.data.stats import write_json_atomic
 from wavelet_jax.evaluation import report
-from wavelet_jax.evaluation.harness import (Execution, PolicyController, episode_keys, execution_of, make_env,
+from wavelet_jax.evaluation.harness import (Execution, PolicyController, execution_of, make_env,
                                             make_rollout, run_episodes)
 
 __all__ = ["EvaluationError", "evaluate_workdir", "evaluate_scripted", "sweep",
@@ -152,6 +152,7 @@ def evaluate_workdir(
     progress: bool = True,
     execution: str | None = None,
     physics_impl: str = "jax",
+    evaluator=None,
 ) -> dict:
     """Evaluates each selected seed of a workdir on the same ``episodes`` test episodes.
 
@@ -159,20 +160,36 @@ def evaluate_workdir(
     the task's own length). ``execution``: how predicted chunks become actions (``parse_execution``;
     default: the run config's ``eval.execution``); an override writes to ``eval/<checkpoint>_<tag>``
     unless ``out`` is given. ``physics_impl``: MJX's implementation of the physics, ``jax`` or
-    ``warp`` (MuJoCo Warp's kernels on an NVIDIA GPU; ``envs/warp_impl.py``). Raises
-    ``EvaluationError`` for bad input before any simulation.
+    ``warp`` (MuJoCo Warp's kernels on an NVIDIA GPU; ``envs/warp_impl.py``). ``evaluator``: the
+    run's own ``harness.TrainingEvaluator`` (its config's environment, execution and test episodes),
+    whose program, compiled during training, then plays the episodes instead of a second compile;
+    only without videos or overrides. Raises ``EvaluationError`` for bad input before any simulation.
     """
+    if evaluator is not None and (video or table_color or wpm_occlusion or episode_length or execution
+                                  or physics_impl != "jax"):
+        raise EvaluationError("evaluate_workdir: a training run's evaluator plays the run config's own "
+                              "environment and execution; it records no videos and takes no table_color, "
+                              "wpm_occlusion, episode_length, execution or physics_impl")
     p = _prepare(workdir, episodes=episodes, seeds=seeds, checkpoint=checkpoint, table_color=table_color,
                  wpm_occlusion=wpm_occlusion, video=video, batch_size=batch_size, task=task, cameras=cameras,
                  eval_seed=eval_seed, episode_length=episode_length, execution=execution,
                  physics_impl=physics_impl)
     workdir, config, pol, env = p["workdir"], p["config"], p["pol"], p["env"]
+    if evaluator is not None and (episodes, p["batch_size"], p["eval_seed"]) != (
+            evaluator.episodes, evaluator.batch_size, evaluator.seed):
+        raise EvaluationError(f"evaluate_workdir: episodes, batch_size, eval_seed = {episodes}, {p['batch_size']}, "
+                              f"{p['eval_seed']} differ from the evaluator's {evaluator.episodes}, "
+                              f"{evaluator.batch_size}, {evaluator.seed}")
     per_seed, frames, curves, t0 = [], None, None, time.time()
     bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
     seed_wall = []
     for i, seed in enumerate(pol.seeds):
         t_seed = time.time()
-        res = run_episodes(p["rollout"], pol.seed_variables(i), episodes, p["batch_size"], p["eval_seed"], progress=bar)
+        if evaluator is not None:
+            res = evaluator.run(pol.seed_variables(i), progress=bar)
+        else:
+            res = run_episodes(p["rollout"], pol.seed_variables(i), episodes, p["batch_size"], p["eval_seed"],
+                               progress=bar)
         seed_wall.append(time.time() - t_seed)  # the first seed's includes compiling the rollout
         per_seed.append(res["stages"])
         if i == 0 and video:

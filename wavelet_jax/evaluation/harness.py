@@ -156,7 +156,10 @@ def run_episodes(rollout, params, num_episodes: int, batch_size: int, seed: int,
 
 class TrainingEvaluator:
     """Success rates during training (``config.eval.every``): built once, compiled once, then
-    called with the policy's variables of every seed (leading seed axis S) every M steps."""
+    called with the policy's variables of every seed (leading seed axis S) every M steps.
+
+    ``run`` plays one seed's test episodes (``evaluate_workdir`` can take this evaluator to reuse its
+    compiled program for the same run); ``use_program`` hands it ``rollout`` compiled ahead."""
 
     def __init__(self, config, pdef, stats):
         self.env = make_env(config)
@@ -164,10 +167,29 @@ class TrainingEvaluator:
         self.episodes, self.batch_size, self.seed = int(ev.episodes), int(min(ev.batch_size, ev.episodes)), int(ev.seed)
         ctrl = PolicyController(pdef, stats, tuple(config.cameras))
         self.rollout = make_rollout(self.env, ctrl, execution_of(config))
+        self.program = None
+
+    def program_args(self, variables) -> tuple:
+        """The arguments of one call of ``rollout`` for one seed's ``variables`` (abstract shapes
+        will do): what compiling it ahead lowers with."""
+        return variables, episode_keys(self.seed, self.batch_size)
+
+    def use_program(self, program) -> None:
+        """Runs ``program`` (``rollout`` compiled for ``program_args``) instead of compiling ``rollout``;
+        arguments it refuses (another layout) fall back to ``rollout``."""
+        self.program = program
+
+    def run(self, variables, progress=None) -> dict:
+        """``run_episodes`` of one seed's ``variables`` on this evaluation's test episodes."""
+        if self.program is not None:
+            try:
+                return run_episodes(self.program, variables, self.episodes, self.batch_size, self.seed, progress)
+            except (TypeError, ValueError):  # refused before running: arguments unlike the compiled ones
+                self.program = None
+        return run_episodes(self.rollout, variables, self.episodes, self.batch_size, self.seed, progress)
 
     def __call__(self, variables) -> dict:
         num_seeds = jax.tree.leaves(variables)[0].shape[0]
-        rates = np.asarray([100.0 * run_episodes(self.rollout, jax.tree.map(lambda x: x[i], variables), self.episodes,
-                                                 self.batch_size, self.seed)["stages"].mean(axis=0)
+        rates = np.asarray([100.0 * self.run(jax.tree.map(lambda x: x[i], variables))["stages"].mean(axis=0)
                             for i in range(num_seeds)])  # [S, 3]
         return {f"success_{name}": rates[:, j] for j, name in enumerate(self.env.stage_names)}

@@ -182,22 +182,28 @@ class _AheadCompile:
         self.thread = threading.Thread(target=run, name="ahead-compile", daemon=True)
         self.thread.start()
 
-    def call(self, name, jitted, *args, timing=None):
+    def wait(self, name, timing=None):
+        """Waits for program ``name`` -> it compiled, or None where compiling it failed."""
         self.pending.discard(name)
         t0 = time.time()
         self.done[name].wait()
         if timing is not None:
             timing[f"ahead_{name}_compile_s"] = self.seconds[name]
             timing[f"ahead_{name}_wait_s"] = time.time() - t0  # of its first call, waiting for that compile
-        exe = self.exes.get(name)
+        if name in self.errors:
+            log.warning("compiling the %s program ahead failed (%s); compiling it now", name, self.errors[name])
+        return self.exes.get(name)
+
+    def call(self, name, jitted, *args, timing=None):
+        exe = self.wait(name, timing)
         if exe is not None:
             try:
                 return exe(*args), exe
             except Exception as e:  # arguments unlike the abstract ones are refused before running
                 if any(x.is_deleted() for x in jax.tree.leaves(args) if isinstance(x, jax.Array)):
                     raise  # it ran (the state was donated): a failure of the step itself
-                self.errors[name] = f"{type(e).__name__}: {e}"
-        log.warning("compiling the %s program ahead failed (%s); compiling it now", name, self.errors.get(name))
+                log.warning("the %s program compiled ahead refused its arguments (%s: %s); compiling it now",
+                            name, type(e).__name__, e)
         return jitted(*args), jitted
 
 
@@ -325,9 +331,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         return list(itertools.islice(val_ds, int(config.val_batches) or None))
 
     # The train step (device loader only: grain's first batch is not at hand yet), then the
-    # validation step, compiled in a thread while the initial state is made or restored; not for a
-    # run that waits in before_first_step (it compiles after the wait).
-    ahead = None
+    # validation step, then the evaluation rollout, compiled in a thread while the initial state is
+    # made or restored (and the first steps run); not for a run that waits in before_first_step (it
+    # compiles after the wait).
+    ahead, evaluator = None, None
     if before_first_step is None and _compile_ahead(config):
         jobs = []
         if on_device:
@@ -340,6 +347,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 return abstract_state, put
 
             jobs.append(("val", eval_step, val_args))
+        if int(config.eval.every) > 0:  # the in-training rollouts' program, last: one seed's episodes
+            evaluator = make_evaluator(config, pdef, stats)
+            if hasattr(evaluator, "program_args"):
+                jobs.append(("eval", evaluator.rollout, lambda: evaluator.program_args(jax.eval_shape(
+                    lambda s: pdef.variables(s.best_params.tree(), s.consts), abstract_one))))
         if jobs:
             ahead = _AheadCompile(jobs)
 
@@ -458,7 +470,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 disable=jax.process_index() != 0 or not config.progress, dynamic_ncols=True)
     pbar.set_postfix_str("compiling the train step", refresh=True)  # until the first step's metrics
     step = start_step
-    evaluator = None
     # max_train_seconds from the loop's start (0 = none): the run stops at the first step past it,
     # as at a boundary (validate, checkpoint), and the next command resumes it.
     time_limit = float(config.max_train_seconds or 0)
@@ -509,6 +520,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 pbar.set_postfix_str(f"rollouts of the best parameters ({int(config.eval.episodes)} a seed)", refresh=True)
                 if evaluator is None:
                     evaluator = make_evaluator(config, pdef, stats)
+                elif ahead is not None and "eval" in ahead.pending:
+                    if (program := ahead.wait("eval", timing)) is not None:
+                        evaluator.use_program(program)
                 # The parameters the run would pick now (the paper's protocol): the best validation so far.
                 row = evaluator(pdef.variables(state.best_params.tree(), state.consts))
                 writer.write(step, "eval", {**row, "params_step": _host(state.best_step)})
