@@ -299,7 +299,7 @@ def test_in_training_rollouts_compiled_ahead_serve_the_final_evaluation(tmp_path
         assert st["per_seed"] == row[f"success_{name}"], name
     own = evaluate_workdir(wd, episodes=4, batch_size=2, progress=False, out=tmp_path / "e2")
     assert own["table"] == reused["table"]
-    with pytest.raises(EvaluationError, match="differ from the evaluator's 4, 2, 10000"):
+    with pytest.raises(EvaluationError, match="differ from the evaluator.s \\(4, 2, 10000\\)"):
         evaluate_workdir(wd, episodes=3, batch_size=2, evaluator=ev, progress=False)
     with pytest.raises(EvaluationError, match="records no videos"):
         evaluate_workdir(wd, episodes=4, batch_size=2, evaluator=ev, video=1, progress=False)

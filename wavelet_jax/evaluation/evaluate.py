@@ -167,29 +167,24 @@ def evaluate_workdir(
     """
     if evaluator is not None and (video or table_color or wpm_occlusion or episode_length or execution
                                   or physics_impl != "jax"):
-        raise EvaluationError("evaluate_workdir: a training run's evaluator plays the run config's own "
-                              "environment and execution; it records no videos and takes no table_color, "
-                              "wpm_occlusion, episode_length, execution or physics_impl")
+        raise EvaluationError("evaluate_workdir: a training run's evaluator plays its config's own episodes: it "
+                              "records no videos and takes no table_color, wpm_occlusion, episode_length, "
+                              "execution or physics_impl")
     p = _prepare(workdir, episodes=episodes, seeds=seeds, checkpoint=checkpoint, table_color=table_color,
                  wpm_occlusion=wpm_occlusion, video=video, batch_size=batch_size, task=task, cameras=cameras,
                  eval_seed=eval_seed, episode_length=episode_length, execution=execution,
                  physics_impl=physics_impl)
     workdir, config, pol, env = p["workdir"], p["config"], p["pol"], p["env"]
-    if evaluator is not None and (episodes, p["batch_size"], p["eval_seed"]) != (
-            evaluator.episodes, evaluator.batch_size, evaluator.seed):
-        raise EvaluationError(f"evaluate_workdir: episodes, batch_size, eval_seed = {episodes}, {p['batch_size']}, "
-                              f"{p['eval_seed']} differ from the evaluator's {evaluator.episodes}, "
-                              f"{evaluator.batch_size}, {evaluator.seed}")
+    ours = (episodes, p["batch_size"], p["eval_seed"])
+    if evaluator is not None and ours != (theirs := (evaluator.episodes, evaluator.batch_size, evaluator.seed)):
+        raise EvaluationError(f"evaluate_workdir: episodes, batch_size, eval_seed = {ours} differ from the evaluator's {theirs}")
     per_seed, frames, curves, t0 = [], None, None, time.time()
     bar = tqdm(total=episodes * len(pol.seeds), desc=f"eval {workdir.name}", unit="ep", disable=not progress)
     seed_wall = []
     for i, seed in enumerate(pol.seeds):
         t_seed = time.time()
-        if evaluator is not None:
-            res = evaluator.run(pol.seed_variables(i), progress=bar)
-        else:
-            res = run_episodes(p["rollout"], pol.seed_variables(i), episodes, p["batch_size"], p["eval_seed"],
-                               progress=bar)
+        v = pol.seed_variables(i)
+        res = evaluator.run(v, bar) if evaluator is not None else run_episodes(p["rollout"], v, *ours, progress=bar)
         seed_wall.append(time.time() - t_seed)  # the first seed's includes compiling the rollout
         per_seed.append(res["stages"])
         if i == 0 and video:

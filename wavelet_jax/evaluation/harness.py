@@ -170,13 +170,11 @@ class TrainingEvaluator:
         self.program = None
 
     def program_args(self, variables) -> tuple:
-        """The arguments of one call of ``rollout`` for one seed's ``variables`` (abstract shapes
-        will do): what compiling it ahead lowers with."""
+        """``rollout``'s arguments for one seed's ``variables`` (abstract ones will do), to compile it ahead."""
         return variables, episode_keys(self.seed, self.batch_size)
 
     def use_program(self, program) -> None:
-        """Runs ``program`` (``rollout`` compiled for ``program_args``) instead of compiling ``rollout``;
-        arguments it refuses (another layout) fall back to ``rollout``."""
+        """Runs ``program`` (``rollout`` compiled for ``program_args``); arguments it refuses fall back to ``rollout``."""
         self.program = program
 
     def run(self, variables, progress=None) -> dict:
