@@ -299,6 +299,19 @@ def test_in_training_rollouts_compiled_ahead_serve_the_final_evaluation(tmp_path
         assert st["per_seed"] == row[f"success_{name}"], name
     own = evaluate_workdir(wd, episodes=4, batch_size=2, progress=False, out=tmp_path / "e2")
     assert own["table"] == reused["table"]
+    # Without compiling ahead (the CPU's default) an evaluator compiles its program at its first call,
+    # for the arguments' shapes: a checkpoint's host arrays, then slices of device arrays, share it.
+    from wavelet_jax.checkpoint import load_policy
+
+    pol = load_policy(wd, "best")
+    fresh = harness.TrainingEvaluator(cfg, pol.pdef, pol.stats)
+    assert evaluate_workdir(wd, episodes=4, batch_size=2, evaluator=fresh, progress=False,
+                            out=tmp_path / "e3")["table"] == reused["table"]
+    program = fresh.program
+    rates = fresh(jax.device_put(pol.variables))
+    assert fresh.program is program and fresh.rollout._cache_size() == 0
+    for name in reused["table"]["stages"]:
+        np.testing.assert_array_equal(rates[f"success_{name}"], row[f"success_{name}"])
     with pytest.raises(EvaluationError, match="differ from the evaluator.s \\(4, 2, 10000\\)"):
         evaluate_workdir(wd, episodes=3, batch_size=2, evaluator=ev, progress=False)
     with pytest.raises(EvaluationError, match="records no videos"):

@@ -155,11 +155,9 @@ def run_episodes(rollout, params, num_episodes: int, batch_size: int, seed: int,
 
 
 class TrainingEvaluator:
-    """Success rates during training (``config.eval.every``): built once, compiled once, then
-    called with the policy's variables of every seed (leading seed axis S) every M steps.
-
-    ``run`` plays one seed's test episodes (``evaluate_workdir`` can take this evaluator to reuse its
-    compiled program for the same run); ``use_program`` hands it ``rollout`` compiled ahead."""
+    """Success rates during training (``config.eval.every``): built once, compiled once, then called with
+    the variables of every seed (leading axis S) every M steps. ``run`` plays one seed's test episodes
+    (``evaluate_workdir`` takes the run's evaluator to reuse its program); ``use_program`` gives it ahead."""
 
     def __init__(self, config, pdef, stats):
         self.env = make_env(config)
@@ -178,13 +176,15 @@ class TrainingEvaluator:
         self.program = program
 
     def run(self, variables, progress=None) -> dict:
-        """``run_episodes`` of one seed's ``variables`` on this evaluation's test episodes."""
-        if self.program is not None:
-            try:
-                return run_episodes(self.program, variables, self.episodes, self.batch_size, self.seed, progress)
-            except (TypeError, ValueError):  # refused before running: arguments unlike the compiled ones
-                self.program = None
-        return run_episodes(self.rollout, variables, self.episodes, self.batch_size, self.seed, progress)
+        """``run_episodes`` of one seed's ``variables`` on this evaluation's test episodes, by one program
+        compiled for their shapes (so the run's device arrays and a checkpoint's host arrays share it)."""
+        if self.program is None:
+            shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), variables)
+            self.program = self.rollout.lower(*self.program_args(shapes)).compile()
+        try:
+            return run_episodes(self.program, variables, self.episodes, self.batch_size, self.seed, progress)
+        except (TypeError, ValueError):  # refused before running: another layout (e.g. seeds on several devices)
+            return run_episodes(self.rollout, variables, self.episodes, self.batch_size, self.seed, progress)
 
     def __call__(self, variables) -> dict:
         num_seeds = jax.tree.leaves(variables)[0].shape[0]
