@@ -432,9 +432,9 @@ def main(argv=None) -> int:
                         "device(s) with 0.9/N of each accelerator's memory (unless XLA_PYTHON_CLIENT_* is "
                         "set): concurrent runs overlap their compiles (host work), but their steps share "
                         "the accelerator by time-slicing, so keep N small (nine runs on one H100 each "
-                        "trained at a fifth to a seventh of a lone run's speed). The demonstrations are recorded first, "
-                        "one process per task; each process logs to <out>/logs/. 1: everything in this "
-                        "process, in order")
+                        "trained at a fifth to a seventh of a lone run's speed). The demonstrations are "
+                        "recorded first, one process per task; each process logs to <out>/logs/. 1: "
+                        "everything in this process, in order")
     p.add_argument("--compilation-cache", default=None, metavar="DIR",
                    help="JAX's persistent compilation cache, on CPUs only: a resumed command and the later runs "
                         "of one policy skip their compiles (default: $JAX_COMPILATION_CACHE_DIR, else "
