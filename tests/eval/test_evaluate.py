@@ -312,6 +312,13 @@ def test_in_training_rollouts_compiled_ahead_serve_the_final_evaluation(tmp_path
     assert fresh.program is program and fresh.rollout._cache_size() == 0
     for name in reused["table"]["stages"]:
         np.testing.assert_array_equal(rates[f"success_{name}"], row[f"success_{name}"])
+    # A command resuming the complete run compiles the rollout ahead once more and runs no step: the
+    # final evaluation takes that program (its wait lands in the run's timing) and compiles nothing else.
+    timing = train_and_evaluate(cfg, wd, make_evaluator=make_evaluator)["timing_s"]
+    assert len(evaluators) == 2 and "ahead_eval_wait_s" not in timing
+    again = evaluate_workdir(wd, episodes=4, batch_size=2, evaluator=evaluators[1], progress=False, out=tmp_path / "e4")
+    assert "ahead_eval_wait_s" in timing and evaluators[1].rollout._cache_size() == 0
+    assert again["table"] == reused["table"]
     with pytest.raises(EvaluationError, match="differ from the evaluator.s \\(4, 2, 10000\\)"):
         evaluate_workdir(wd, episodes=3, batch_size=2, evaluator=ev, progress=False)
     with pytest.raises(EvaluationError, match="records no videos"):

@@ -165,19 +165,21 @@ class TrainingEvaluator:
         self.episodes, self.batch_size, self.seed = int(ev.episodes), int(min(ev.batch_size, ev.episodes)), int(ev.seed)
         ctrl = PolicyController(pdef, stats, tuple(config.cameras))
         self.rollout = make_rollout(self.env, ctrl, execution_of(config))
-        self.program = None
+        self.program, self._wait = None, None
 
     def program_args(self, variables) -> tuple:
         """``rollout``'s arguments for one seed's ``variables`` (abstract ones will do), to compile it ahead."""
         return variables, episode_keys(self.seed, self.batch_size)
 
-    def use_program(self, program) -> None:
-        """Runs ``program`` (``rollout`` compiled for ``program_args``); arguments it refuses fall back to ``rollout``."""
-        self.program = program
+    def use_program(self, wait) -> None:
+        """``wait() -> program | None``: ``rollout`` compiled (ahead) for ``program_args``, taken at the first call."""
+        self._wait = wait
 
     def run(self, variables, progress=None) -> dict:
         """``run_episodes`` of one seed's ``variables`` on this evaluation's test episodes, by one program
         compiled for their shapes (so the run's device arrays and a checkpoint's host arrays share it)."""
+        if self.program is None and self._wait is not None:
+            self.program, self._wait = self._wait(), None
         if self.program is None:
             shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), variables)
             self.program = self.rollout.lower(*self.program_args(shapes)).compile()

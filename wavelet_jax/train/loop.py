@@ -354,6 +354,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                     lambda s: pdef.variables(s.best_params.tree(), s.consts), abstract_one))))
         if jobs:
             ahead = _AheadCompile(jobs)
+            if "eval" in ahead.done:  # the first rollouts (in the loop or after it) take it
+                evaluator.use_program(lambda: ahead.wait("eval", timing))
 
     t_state = time.time()
     mngr = ckpt.latest_manager(workdir, int(config.keep_checkpoints)) if (workdir / "checkpoints").is_dir() else None
@@ -520,9 +522,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 pbar.set_postfix_str(f"rollouts of the best parameters ({int(config.eval.episodes)} a seed)", refresh=True)
                 if evaluator is None:
                     evaluator = make_evaluator(config, pdef, stats)
-                elif ahead is not None and "eval" in ahead.pending:
-                    if (program := ahead.wait("eval", timing)) is not None:
-                        evaluator.use_program(program)
                 # The parameters the run would pick now (the paper's protocol): the best validation so far.
                 row = evaluator(pdef.variables(state.best_params.tree(), state.consts))
                 writer.write(step, "eval", {**row, "params_step": _host(state.best_step)})
